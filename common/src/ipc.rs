@@ -1,0 +1,205 @@
+//! Service names and the one place where every iceoryx2 service is opened.
+//!
+//! iceoryx2 refuses to open a service whose quality-of-service settings differ from the ones it was
+//! created with, so every process opens a service through [`open`] with the settings of its [`Topic`].
+//! Names are `<prefix>/<topic>`; the prefix (default `fkd`, config `ipc.prefix`) lets tests and several
+//! cars on one machine run side by side.
+
+use core::fmt::Debug;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+
+use crate::messages::*;
+
+/// A service of the system: its name below the prefix and its buffer sizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Topic {
+    pub name: &'static str,
+    /// Samples the publisher keeps for subscribers that join late.
+    pub history: usize,
+    /// Samples a subscriber can hold before the oldest is overwritten.
+    pub buffer: usize,
+}
+
+/// Pose and twist measurements (200 Hz).
+pub const SENSOR: Topic = Topic { name: "sensor", history: 0, buffer: 64 };
+/// VESC telemetry (executor rate).
+pub const TELEMETRY: Topic = Topic { name: "telemetry", history: 0, buffer: 16 };
+/// State estimates: the state ring buffer, 5 s at 200 Hz kept for late joiners.
+pub const STATE: Topic = Topic { name: "state", history: 1000, buffer: 1000 };
+/// Optimizer plans.
+pub const PLAN: Topic = Topic { name: "plan", history: 1, buffer: 8 };
+/// Control queue with absolute slot times (updater or teleop → executor).
+pub const QUEUE: Topic = Topic { name: "queue", history: 1, buffer: 8 };
+/// What the executor sent, after limits.
+pub const ACTUATION: Topic = Topic { name: "actuation", history: 0, buffer: 64 };
+/// Simulator ground truth, for evaluation only.
+pub const TRUTH: Topic = Topic { name: "truth", history: 0, buffer: 256 };
+
+/// Every topic, in pipeline order (for the monitor and recorder).
+pub const ALL_TOPICS: [Topic; 7] = [SENSOR, TELEMETRY, STATE, PLAN, QUEUE, ACTUATION, TRUTH];
+
+const MAX_PUBLISHERS: usize = 4;
+const MAX_SUBSCRIBERS: usize = 16;
+const MAX_NODES: usize = 32;
+
+/// The message type carried by each topic, checked at compile time where a topic is opened.
+pub trait TopicType: Debug + ZeroCopySend + Copy + 'static {}
+impl TopicType for SensorSample {}
+impl TopicType for VescTelemetry {}
+impl TopicType for StateEstimate {}
+impl TopicType for ControlPlan {}
+impl TopicType for ControlQueue {}
+impl TopicType for Actuation {}
+impl TopicType for GroundTruth {}
+
+/// A failure to set up shared-memory communication, naming the service or node.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    #[error("invalid iceoryx2 name {name:?}: {reason}")]
+    BadName { name: String, reason: String },
+    #[error("cannot create iceoryx2 node {name:?}: {reason}")]
+    Node { name: String, reason: String },
+    #[error("cannot open service {service:?} (payload {payload}): {reason}")]
+    Service { service: String, payload: &'static str, reason: String },
+    #[error("cannot create {what} on service {service:?}: {reason}")]
+    Port { service: String, what: &'static str, reason: String },
+    #[error("cannot send on service {service:?}: {reason}")]
+    Send { service: String, reason: String },
+    #[error("cannot receive on service {service:?}: {reason}")]
+    Receive { service: String, reason: String },
+}
+
+pub type Node = iceoryx2::node::Node<ipc::Service>;
+
+/// `<prefix>/<topic>`.
+pub fn service_name(prefix: &str, topic: &Topic) -> String {
+    format!("{prefix}/{}", topic.name)
+}
+
+/// A node with iceoryx2's own signal handling disabled: processes install their own SIGINT/SIGTERM
+/// handlers with `signal-hook` (see DEPS.md).
+pub fn node(name: &str) -> Result<Node, IpcError> {
+    let node_name: NodeName = name
+        .try_into()
+        .map_err(|e| IpcError::BadName { name: name.to_string(), reason: format!("{e:?}") })?;
+    NodeBuilder::new()
+        .name(&node_name)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| IpcError::Node { name: name.to_string(), reason: format!("{e:?}") })
+}
+
+/// Opens (or creates) the service of `topic` with the settings every process shares.
+pub fn open<T: TopicType>(
+    node: &Node,
+    prefix: &str,
+    topic: &Topic,
+) -> Result<PortFactory<ipc::Service, T, ()>, IpcError> {
+    let name = service_name(prefix, topic);
+    let service_name: ServiceName = name
+        .as_str()
+        .try_into()
+        .map_err(|e| IpcError::BadName { name: name.clone(), reason: format!("{e:?}") })?;
+    node.service_builder(&service_name)
+        .publish_subscribe::<T>()
+        .history_size(topic.history)
+        .subscriber_max_buffer_size(topic.buffer.max(topic.history).max(1))
+        .max_publishers(MAX_PUBLISHERS)
+        .max_subscribers(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| IpcError::Service {
+            service: name,
+            // SAFETY: type_name only returns a static string.
+            payload: unsafe { <T as ZeroCopySend>::type_name() },
+            reason: format!("{e:?}"),
+        })
+}
+
+/// A publisher on `topic` that stamps nothing itself: callers fill `seq` and times.
+pub struct Pub<T: TopicType> {
+    service: String,
+    publisher: Publisher<ipc::Service, T, ()>,
+    _factory: PortFactory<ipc::Service, T, ()>,
+}
+
+impl<T: TopicType> Pub<T> {
+    pub fn new(node: &Node, prefix: &str, topic: &Topic) -> Result<Self, IpcError> {
+        let factory = open::<T>(node, prefix, topic)?;
+        let service = service_name(prefix, topic);
+        let publisher = factory.publisher_builder().create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            what: "publisher",
+            reason: format!("{e:?}"),
+        })?;
+        Ok(Self { service, publisher, _factory: factory })
+    }
+
+    /// Sends a copy of `value` to every subscriber (no allocation).
+    pub fn send(&self, value: &T) -> Result<(), IpcError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| IpcError::Send { service: self.service.clone(), reason: format!("{e:?}") })?;
+        let sample = sample.write_payload(*value);
+        sample
+            .send()
+            .map(|_| ())
+            .map_err(|e| IpcError::Send { service: self.service.clone(), reason: format!("{e:?}") })
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}
+
+/// A subscriber on `topic`.
+pub struct Sub<T: TopicType> {
+    service: String,
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    _factory: PortFactory<ipc::Service, T, ()>,
+}
+
+impl<T: TopicType> Sub<T> {
+    pub fn new(node: &Node, prefix: &str, topic: &Topic) -> Result<Self, IpcError> {
+        let factory = open::<T>(node, prefix, topic)?;
+        let service = service_name(prefix, topic);
+        let subscriber = factory
+            .subscriber_builder()
+            .buffer_size(topic.buffer.max(topic.history).max(1))
+            .create()
+            .map_err(|e| IpcError::Port {
+                service: service.clone(),
+                what: "subscriber",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self { service, subscriber, _factory: factory })
+    }
+
+    /// The next sample in arrival order, copied out.
+    pub fn recv(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some(*sample.payload())),
+            Ok(None) => Ok(None),
+            Err(e) => Err(IpcError::Receive { service: self.service.clone(), reason: format!("{e:?}") }),
+        }
+    }
+
+    /// Drains every pending sample and returns the newest one (or `None` when nothing arrived).
+    pub fn latest(&self) -> Result<Option<T>, IpcError> {
+        let mut newest = None;
+        while let Some(v) = self.recv()? {
+            newest = Some(v);
+        }
+        Ok(newest)
+    }
+
+    pub fn service(&self) -> &str {
+        &self.service
+    }
+}

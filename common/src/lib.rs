@@ -1,0 +1,10 @@
+//! Optim-FKD shared crate: the message types every process exchanges, service names, configuration, the
+//! clock, the VESC protocol codec.
+
+pub mod clock;
+pub mod config;
+pub mod ipc;
+pub mod messages;
+pub mod vesc;
+
+pub use messages::*;
