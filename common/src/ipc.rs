@@ -82,7 +82,10 @@ pub fn service_name(prefix: &str, topic: &Topic) -> String {
 
 /// A node with iceoryx2's own signal handling disabled: processes install their own SIGINT/SIGTERM
 /// handlers with `signal-hook` (see DEPS.md).
+///
+/// iceoryx2's own log output is limited to errors unless `IOX2_LOG_LEVEL` says otherwise.
 pub fn node(name: &str) -> Result<Node, IpcError> {
+    set_log_level_from_env_or(LogLevel::Error);
     let node_name: NodeName = name
         .try_into()
         .map_err(|e| IpcError::BadName { name: name.to_string(), reason: format!("{e:?}") })?;

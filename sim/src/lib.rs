@@ -16,3 +16,5 @@ pub use params::SimParams;
 pub use plant::Car;
 pub mod sensor;
 pub mod vesc_emu;
+pub mod world;
+pub mod pty;

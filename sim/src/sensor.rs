@@ -35,8 +35,9 @@ impl SensorEmulator {
     pub fn new(rate_hz: f64, latency_s: f64, noise: NoiseParams, seed: u64) -> Self {
         let period_ns = s_to_ns(1.0 / rate_hz).max(1);
         let latency_ns = s_to_ns(latency_s);
-        // Room for every sample in flight, so the queue never allocates while running.
-        let cap = (latency_ns / period_ns) as usize + 8;
+        // Room for every sample in flight plus a poll interval of up to 64 periods, so the queue never
+        // allocates while running.
+        let cap = (latency_ns / period_ns) as usize + 64;
         Self {
             period_ns,
             latency_ns,
