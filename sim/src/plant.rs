@@ -374,11 +374,15 @@ impl Car {
         // Kinematic bicycle (rear axle without lateral slip), relaxed towards.
         let r_kin = vx * delta.tan() / l;
         let vy_kin = lr * r_kin;
+        // The pull towards the kinematic values is a tire force too: it stays within friction.
         let kin_vx = (fxf + fxr) / m;
-        let kin_vy = (vy_kin - vy) / v.kinematic_relax_s;
-        let kin_r = (r_kin - r) / v.kinematic_relax_s;
+        let a_max = v.mu * G;
+        let kin_vy = ((vy_kin - vy) / v.kinematic_relax_s).clamp(-a_max, a_max);
+        let yaw_max = a_max * m * lf.max(lr) / v.yaw_inertia_kgm2;
+        let kin_r = ((r_kin - r) / v.kinematic_relax_s).clamp(-yaw_max, yaw_max);
 
-        let w = smoothstep((vx.abs() - v.blend_low_mps) / (v.blend_high_mps - v.blend_low_mps));
+        // Blend on the speed over ground, so a car sliding sideways stays in the dynamic model.
+        let w = smoothstep((vx.hypot(vy) - v.blend_low_mps) / (v.blend_high_mps - v.blend_low_mps));
         let dvx = w * dyn_vx + (1.0 - w) * kin_vx;
         let dvy = w * dyn_vy + (1.0 - w) * kin_vy;
         let dr = w * dyn_r + (1.0 - w) * kin_r;

@@ -119,8 +119,9 @@ proptest! {
                 prop_assert!(c.is_finite(), "non-finite state after {:?}: {:?}", k, c.state());
                 prop_assert!(c.state().is_finite());
                 let (ax, ay) = c.accel_cg();
-                // Friction bounds the dynamic regime; the low-speed kinematic blend is bounded by the speed loop.
-                prop_assert!(ax.hypot(ay) < 100.0, "acceleration {ax}, {ay}");
+                // Friction bounds every force; in the low-speed blend the kinematic pull is friction-limited per
+                // axis, so the total stays within twice mu g.
+                prop_assert!(ax.hypot(ay) <= 2.0 * p.vehicle.mu * G, "acceleration {ax}, {ay}");
             }
         }
         let _ = EscMode::Released;
