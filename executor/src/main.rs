@@ -1,0 +1,154 @@
+//! `fkd-executor`: drives the VESC at a fixed rate from the control queue; brakes when no fresh control is
+//! there, when the serial port is lost, and on SIGINT/SIGTERM.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use clap::Parser;
+use fkd_common::clock::{ns_to_s, Clock, Deadlines, MonotonicClock};
+use fkd_common::config::{Calibration, ConfigFile, IpcConfig};
+use fkd_common::ipc::{self, Pub, Sub};
+use fkd_common::{Actuation, ControlQueue, VescTelemetry, MAX_STEPS};
+use fkd_executor::core::{ExecutorConfig, ExecutorCore};
+use fkd_executor::link::SerialLink;
+use fkd_executor::Executor;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fkd-executor",
+    version,
+    about = "Fixed-rate executor: control queue -> VESC commands on a serial port, with a braking watchdog",
+    long_about = "Fixed-rate executor. Every period (absolute deadlines, [executor].rate_hz, 20 Hz by default) it takes \
+the control of the current slot from <prefix>/queue, turns (v, omega) into ERPM and servo position through \
+[calibration] with clipping and rate limits, writes SET_RPM + SET_SERVO_POS (+ GET_VALUES) to the VESC, and \
+publishes what it sent on <prefix>/actuation and the VESC's replies on <prefix>/telemetry. With no valid control \
+for longer than [executor].max_staleness_s it brakes (SET_CURRENT_BRAKE, servo centred) and keeps sending every \
+period. SIGINT/SIGTERM: brake, centre, exit 0. A missing or lost serial port is reopened with backoff."
+)]
+struct Args {
+    /// Serial port of the VESC (e.g. /dev/ttyACM0, or the simulator's --serial-link).
+    #[arg(long, value_name = "PATH")]
+    port: String,
+    /// Configuration override file (only the keys you change); may be given several times.
+    #[arg(long = "config", value_name = "FILE")]
+    configs: Vec<PathBuf>,
+    /// Service-name prefix (overrides [ipc].prefix).
+    #[arg(long, value_name = "PREFIX")]
+    ipc_prefix: Option<String>,
+}
+
+fn log(msg: &str) {
+    eprintln!("fkd-executor: {msg}");
+}
+
+fn main() {
+    match run(Args::parse()) {
+        Ok(()) => {}
+        Err(e) => {
+            eprintln!("fkd-executor: error: {e}");
+            std::process::exit(1);
+        }
+    }
+}
+
+fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg = ConfigFile::load(&args.configs)?;
+    if let Some(p) = &args.ipc_prefix {
+        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
+    }
+    let ex_cfg: ExecutorConfig = cfg.section("executor")?;
+    ex_cfg.validate()?;
+    let cal: Calibration = cfg.section("calibration")?;
+    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+
+    let node = ipc::node("fkd-executor")?;
+    let queue_sub: Sub<ControlQueue> = Sub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
+    let act_pub: Pub<Actuation> = Pub::new(&node, &ipc_cfg.prefix, &ipc::ACTUATION)?;
+    let tel_pub: Pub<VescTelemetry> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TELEMETRY)?;
+
+    let link = SerialLink::new(&args.port, ex_cfg.baud, ex_cfg.reconnect_min_s, ex_cfg.reconnect_max_s);
+    let mut exec = Executor::new(ExecutorCore::new(ex_cfg, cal), link);
+    let clock = MonotonicClock;
+    let period = ex_cfg.period_ns();
+    let start = clock.now_ns();
+    let mut deadlines = Deadlines::new(start + period, period);
+    log(&format!(
+        "driving {} at {} Hz from {}; watchdog {} ms",
+        args.port,
+        ex_cfg.rate_hz,
+        queue_sub.service(),
+        ex_cfg.max_staleness_s * 1e3
+    ));
+
+    let mut queue = ControlQueue::default();
+    let mut have_queue = false;
+    let mut rejected = 0u64;
+    let mut ipc_errors = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        let deadline = deadlines.current();
+        clock.sleep_until(deadline);
+        if stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if clock.now_ns() < deadline {
+            continue; // woken early by a signal that was not a stop request
+        }
+        // The newest queue replaces the previous one whole; a malformed one is dropped.
+        loop {
+            match queue_sub.recv() {
+                Ok(Some(q)) => {
+                    if q.dt_ns > 0 && (q.len as usize) <= MAX_STEPS {
+                        queue = q;
+                        have_queue = true;
+                    } else {
+                        rejected += 1;
+                        if rejected.is_power_of_two() {
+                            log(&format!(
+                                "dropped malformed control queue seq {} (dt_ns {}, len {}; expected dt_ns > 0, len <= {MAX_STEPS}); {rejected} so far",
+                                q.seq, q.dt_ns, q.len
+                            ));
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    ipc_errors += 1;
+                    if ipc_errors.is_power_of_two() {
+                        log(&e.to_string());
+                    }
+                    break;
+                }
+            }
+        }
+        let now = clock.now_ns();
+        let (act, telemetry) = exec.tick(have_queue.then_some(&queue), deadline, now, &mut |m| log(m));
+        let sent = [act_pub.send(&act).err(), telemetry.and_then(|t| tel_pub.send(&t).err())];
+        for e in sent.into_iter().flatten() {
+            ipc_errors += 1;
+            if ipc_errors.is_power_of_two() {
+                log(&e.to_string());
+            }
+        }
+        deadlines.advance(clock.now_ns());
+    }
+
+    let act = exec.brake_now(clock.now_ns(), 3, &mut |m| log(m));
+    let _ = act_pub.send(&act);
+    let s = exec.stats();
+    log(&format!(
+        "stopped: braked and centred the servo; {} periods ({} braking, {} skipped), {} serial errors, {} telemetry replies, ran {:.1} s",
+        s.periods,
+        s.brake_periods,
+        deadlines.skipped(),
+        s.serial_errors,
+        s.telemetry,
+        ns_to_s(clock.now_ns() - start)
+    ));
+    Ok(())
+}
