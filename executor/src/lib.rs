@@ -81,6 +81,10 @@ impl<L: VescLink> Executor<L> {
         let telemetry = self.read_telemetry(now_ns, log);
         let mut act = self.core.step(queue, deadline_ns, now_ns);
         self.send(&mut act, now_ns, log);
+        self.stats.periods += 1;
+        if act.mode == BRAKE {
+            self.stats.brake_periods += 1;
+        }
         (act, telemetry)
     }
 
@@ -115,10 +119,6 @@ impl<L: VescLink> Executor<L> {
         act.serial_ok = ok as u8;
         if ok && request {
             self.last_request = Some((act.seq, now_ns));
-        }
-        self.stats.periods += 1;
-        if act.mode == BRAKE {
-            self.stats.brake_periods += 1;
         }
     }
 
