@@ -55,9 +55,7 @@ impl Clock for MonotonicClock {
         };
         // SAFETY: plain syscall with a timespec we own. An EINTR (a signal) returns early on purpose: the
         // caller's loop checks its shutdown flag and sleeps again to the same absolute deadline otherwise.
-        unsafe {
-            libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, core::ptr::null_mut())
-        };
+        unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, core::ptr::null_mut()) };
     }
 }
 

@@ -108,7 +108,10 @@ impl ConfigFile {
                     section: name.to_string(),
                 })?,
                 _ => {
-                    return Err(ConfigError::MissingSection { file: self.base_origin.clone(), section: name.to_string() })
+                    return Err(ConfigError::MissingSection {
+                        file: self.base_origin.clone(),
+                        section: name.to_string(),
+                    })
                 }
             };
         }
@@ -116,7 +119,11 @@ impl ConfigFile {
         let de = serde_path_to_error::Deserializer::new(value, &mut track);
         T::deserialize(de).map_err(|e: toml::de::Error| {
             let inner = track.path().to_string();
-            let mut key = if inner.is_empty() || inner == "?" || inner == "." { name.to_string() } else { format!("{name}.{inner}") };
+            let mut key = if inner.is_empty() || inner == "?" || inner == "." {
+                name.to_string()
+            } else {
+                format!("{name}.{inner}")
+            };
             let msg = e.message().to_string();
             // serde reports a missing field at its parent: name the field itself.
             if let Some(field) = msg.strip_prefix("missing field `").and_then(|r| r.strip_suffix('`')) {
@@ -163,7 +170,11 @@ fn merge(
         match (slot, v) {
             (Value::Table(bt), Value::Table(ot)) => merge(bt, ot, &dotted, origin, origins)?,
             (Value::Table(_), other) => {
-                return Err(ConfigError::NotATable { file: origin.to_string(), key: dotted, found: other.type_str().into() })
+                return Err(ConfigError::NotATable {
+                    file: origin.to_string(),
+                    key: dotted,
+                    found: other.type_str().into(),
+                })
             }
             (slot, v) => {
                 *slot = v;

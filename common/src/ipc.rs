@@ -86,9 +86,8 @@ pub fn service_name(prefix: &str, topic: &Topic) -> String {
 /// iceoryx2's own log output is limited to errors unless `IOX2_LOG_LEVEL` says otherwise.
 pub fn node(name: &str) -> Result<Node, IpcError> {
     set_log_level_from_env_or(LogLevel::Error);
-    let node_name: NodeName = name
-        .try_into()
-        .map_err(|e| IpcError::BadName { name: name.to_string(), reason: format!("{e:?}") })?;
+    let node_name: NodeName =
+        name.try_into().map_err(|e| IpcError::BadName { name: name.to_string(), reason: format!("{e:?}") })?;
     NodeBuilder::new()
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -103,10 +102,8 @@ pub fn open<T: TopicType>(
     topic: &Topic,
 ) -> Result<PortFactory<ipc::Service, T, ()>, IpcError> {
     let name = service_name(prefix, topic);
-    let service_name: ServiceName = name
-        .as_str()
-        .try_into()
-        .map_err(|e| IpcError::BadName { name: name.clone(), reason: format!("{e:?}") })?;
+    let service_name: ServiceName =
+        name.as_str().try_into().map_err(|e| IpcError::BadName { name: name.clone(), reason: format!("{e:?}") })?;
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
         .history_size(topic.history)
@@ -172,14 +169,9 @@ impl<T: TopicType> Sub<T> {
     pub fn new(node: &Node, prefix: &str, topic: &Topic) -> Result<Self, IpcError> {
         let factory = open::<T>(node, prefix, topic)?;
         let service = service_name(prefix, topic);
-        let subscriber = factory
-            .subscriber_builder()
-            .buffer_size(topic.buffer.max(topic.history).max(1))
-            .create()
-            .map_err(|e| IpcError::Port {
-                service: service.clone(),
-                what: "subscriber",
-                reason: format!("{e:?}"),
+        let subscriber =
+            factory.subscriber_builder().buffer_size(topic.buffer.max(topic.history).max(1)).create().map_err(|e| {
+                IpcError::Port { service: service.clone(), what: "subscriber", reason: format!("{e:?}") }
             })?;
         Ok(Self { service, subscriber, _factory: factory })
     }

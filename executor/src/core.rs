@@ -124,9 +124,12 @@ impl ExecutorCore {
     /// - otherwise → BRAKE with the servo centred (the watchdog), until fresh controls arrive.
     pub fn step(&mut self, queue: Option<&ControlQueue>, deadline_ns: u64, now_ns: u64) -> Actuation {
         let slot = queue.and_then(|q| {
-            q.slot_at(deadline_ns)
-                .filter(|(_, c)| c.is_finite())
-                .map(|(t, c)| LastValid { control: c, valid_until_ns: t + q.dt_ns, src_seq: q.seq, slot_t_ns: t })
+            q.slot_at(deadline_ns).filter(|(_, c)| c.is_finite()).map(|(t, c)| LastValid {
+                control: c,
+                valid_until_ns: t + q.dt_ns,
+                src_seq: q.seq,
+                slot_t_ns: t,
+            })
         });
         let (mode, chosen) = match slot {
             Some(lv) => {

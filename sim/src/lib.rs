@@ -14,7 +14,7 @@ pub mod report;
 
 pub use params::SimParams;
 pub use plant::Car;
+pub mod pty;
 pub mod sensor;
 pub mod vesc_emu;
 pub mod world;
-pub mod pty;

@@ -78,7 +78,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let truth_pub: Pub<GroundTruth> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TRUTH)?;
     let mut csv = match &args.truth_csv {
         Some(path) => {
-            let f = std::fs::File::create(path).map_err(|e| format!("cannot create --truth-csv {}: {e}", path.display()))?;
+            let f = std::fs::File::create(path)
+                .map_err(|e| format!("cannot create --truth-csv {}: {e}", path.display()))?;
             let mut w = std::io::BufWriter::new(f);
             writeln!(w, "t,x,y,theta,vx,vy,omega,steer,erpm")?;
             Some(w)

@@ -259,8 +259,8 @@ impl Car {
         let k2 = self.eval(&add(&b0, &k1.deriv, dt / 2.0));
         let k3 = self.eval(&add(&b0, &k2.deriv, dt / 2.0));
         let k4 = self.eval(&add(&b0, &k3.deriv, dt));
-        for i in 0..6 {
-            self.body[i] = b0[i] + dt / 6.0 * (k1.deriv[i] + 2.0 * k2.deriv[i] + 2.0 * k3.deriv[i] + k4.deriv[i]);
+        for (i, x) in self.body.iter_mut().enumerate() {
+            *x = b0[i] + dt / 6.0 * (k1.deriv[i] + 2.0 * k2.deriv[i] + 2.0 * k3.deriv[i] + k4.deriv[i]);
         }
         self.accel = k1.accel;
         self.fx_total = k1.fx_total;

@@ -60,7 +60,7 @@ impl SimWorld {
             n += 1;
             let truth = self.car.state();
             self.sensor.observe(self.sim_ns, &truth);
-            if self.car.steps() % self.truth_every == 0 {
+            if self.car.steps().is_multiple_of(self.truth_every) {
                 on_truth(&self.truth());
                 self.truth_seq += 1;
             }

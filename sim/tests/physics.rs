@@ -28,7 +28,11 @@ fn high_speed_understeers_and_never_exceeds_the_friction_limit() {
         let c = steady_circle(&p, v, 0.3, 8.0, 4.0);
         assert!(c.radius > last, "radius must grow with speed: {v} m/s gives {:.3} after {last:.3}", c.radius);
         last = c.radius;
-        assert!(c.peak_lateral_accel <= mu_g * (1.0 + 1e-9), "{v} m/s: a_y {:.3} > mu g {mu_g:.3}", c.peak_lateral_accel);
+        assert!(
+            c.peak_lateral_accel <= mu_g * (1.0 + 1e-9),
+            "{v} m/s: a_y {:.3} > mu g {mu_g:.3}",
+            c.peak_lateral_accel
+        );
         assert!(c.peak_accel <= mu_g * (1.0 + 1e-9), "{v} m/s: |a| {:.3} > mu g {mu_g:.3}", c.peak_accel);
     }
     let fast = steady_circle(&p, 4.0, 0.3, 8.0, 4.0);

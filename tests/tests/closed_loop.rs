@@ -88,10 +88,18 @@ fn constant_control_drives_the_expected_circle_and_the_watchdog_stops_the_car() 
     let after: Vec<&GroundTruth> = truth.iter().filter(|g| g.t_ns > watchdog_bound).collect();
     assert!(after.len() > 100, "truth stream stopped");
     for g in &after {
-        assert!(g.state.vx.abs() < 0.02, "still moving at {:.3} m/s {:.2} s after the queue ended", g.state.vx, (g.t_ns - t_end) as f64 * 1e-9);
+        assert!(
+            g.state.vx.abs() < 0.02,
+            "still moving at {:.3} m/s {:.2} s after the queue ended",
+            g.state.vx,
+            (g.t_ns - t_end) as f64 * 1e-9
+        );
     }
     let braking: Vec<&Actuation> = acts.iter().filter(|a| a.t_deadline_ns > t_end + NS_PER_S / 4).collect();
-    assert!(!braking.is_empty() && braking.iter().all(|a| a.mode == BRAKE), "the watchdog must brake after the queue ran out");
+    assert!(
+        !braking.is_empty() && braking.iter().all(|a| a.mode == BRAKE),
+        "the watchdog must brake after the queue ran out"
+    );
     let first_brake = acts.iter().find(|a| a.t_deadline_ns > t_end && a.mode == BRAKE).unwrap();
     let hold = (first_brake.t_deadline_ns - t_end) as f64 * 1e-9;
     eprintln!("queue ended; executor braked {hold:.3} s later");
