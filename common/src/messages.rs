@@ -287,7 +287,8 @@ pub struct GroundTruth {
     pub steer: f64,
     /// Actual motor ERPM.
     pub erpm: f64,
-    /// Lateral and longitudinal acceleration of the reference point in the body frame [m/s^2].
+    /// Longitudinal and lateral acceleration of the centre of mass in the body frame [m/s^2] (the friction
+    /// limit bounds it: |a| <= mu g).
     pub ax: f64,
     pub ay: f64,
     /// 1 when the ESC is driving, 0 when it released the motor (command timeout), 2 when braking.
