@@ -7,8 +7,8 @@
 //! Conventions (DESIGN.md "Time, frames, units"):
 //! - every time is `CLOCK_MONOTONIC` in nanoseconds (`u64`), see [`crate::clock`];
 //! - every message has its own `seq` (per publisher, starting at 0, +1 per message) and the time it is valid
-//!   for, plus the `src_seq` / `src_t_ns` of the input it was computed from (provenance), so the monitor can
-//!   measure each hop;
+//!   for, plus the `src_seq` / `src_t_ns` of the input it was computed from (provenance): `src_t_ns` is always
+//!   the *publish* time of that input, so `t_pub_ns - src_t_ns` is the latency of one hop;
 //! - REP-103 frames and SI units: state `(x, y, theta, vx, vy, omega)` with `vx, vy` in the body frame,
 //!   control `(v, omega)`.
 
@@ -141,9 +141,11 @@ pub mod plan_status {
 pub struct ControlPlan {
     pub seq: u64,
     pub t_pub_ns: u64,
-    /// Provenance: the state estimate xi the plan starts from (`src_t_ns` = t(xi)).
+    /// Provenance: the state estimate xi the plan starts from (its `seq` and publish time).
     pub src_seq: u64,
     pub src_t_ns: u64,
+    /// t(xi): the time the origin state is valid for (its measurement time).
+    pub t_origin_ns: u64,
     /// Control step tau.
     pub dt_ns: u64,
     /// Number of valid entries in `controls` and `predicted`.
@@ -153,9 +155,9 @@ pub struct ControlPlan {
     pub _pad: u32,
     pub cost: f64,
     pub solve_ns: u64,
-    /// `controls[i]` is applied over `[t(xi) + i*dt, t(xi) + (i+1)*dt)`.
+    /// `controls[i]` is applied over `[t_origin + i*dt, t_origin + (i+1)*dt)`.
     pub controls: [Control; MAX_STEPS],
-    /// `predicted[i]` is the predicted state at `t(xi) + (i+1)*dt`.
+    /// `predicted[i]` is the predicted state at `t_origin + (i+1)*dt`.
     pub predicted: [State; MAX_STEPS],
 }
 
@@ -166,6 +168,7 @@ impl Default for ControlPlan {
             t_pub_ns: 0,
             src_seq: 0,
             src_t_ns: 0,
+            t_origin_ns: 0,
             dt_ns: 0,
             len: 0,
             status: 0,
@@ -187,7 +190,7 @@ impl Default for ControlPlan {
 pub struct ControlQueue {
     pub seq: u64,
     pub t_pub_ns: u64,
-    /// Provenance: the plan it was made from (its `seq` and its origin time t(xi)).
+    /// Provenance: the plan it was made from (its `seq` and publish time).
     pub src_seq: u64,
     pub src_t_ns: u64,
     pub t_start_ns: u64,
@@ -252,13 +255,17 @@ pub mod actuation_mode {
 #[repr(C)]
 pub struct Actuation {
     pub seq: u64,
-    /// When the frames were written (the period's deadline for a punctual loop).
+    /// When writing the frames completed.
     pub t_ns: u64,
     /// The deadline of this period.
     pub t_deadline_ns: u64,
-    /// Provenance: the control queue the control came from and the start of its slot (0 when braking).
+    /// When the loop woke up for it (`t_wake_ns - t_deadline_ns` is the period's jitter).
+    pub t_wake_ns: u64,
+    /// Provenance: the control queue the control came from (its `seq` and publish time; 0 when braking).
     pub src_seq: u64,
     pub src_t_ns: u64,
+    /// Start of the queue slot the control came from (0 when braking).
+    pub slot_t_ns: u64,
     /// The control after clipping and rate limits (zero when braking).
     pub control: Control,
     /// Steering angle [rad] after limits.
@@ -267,8 +274,6 @@ pub struct Actuation {
     pub servo: f64,
     /// Brake current [A], non-zero only when braking.
     pub brake_current: f64,
-    /// `t_ns - t_deadline_ns`, the lateness of this period.
-    pub jitter_ns: i64,
     pub mode: u8,
     /// 1 when the serial port was written successfully this period.
     pub serial_ok: u8,
@@ -314,9 +319,9 @@ mod tests {
         assert_eq!((size_of::<SensorSample>(), align_of::<SensorSample>()), (72, 8));
         assert_eq!((size_of::<VescTelemetry>(), align_of::<VescTelemetry>()), (104, 8));
         assert_eq!((size_of::<StateEstimate>(), align_of::<StateEstimate>()), (96, 8));
-        assert_eq!((size_of::<ControlPlan>(), align_of::<ControlPlan>()), (6472, 8));
+        assert_eq!((size_of::<ControlPlan>(), align_of::<ControlPlan>()), (6480, 8));
         assert_eq!((size_of::<ControlQueue>(), align_of::<ControlQueue>()), (1656, 8));
-        assert_eq!((size_of::<Actuation>(), align_of::<Actuation>()), (104, 8));
+        assert_eq!((size_of::<Actuation>(), align_of::<Actuation>()), (112, 8));
         assert_eq!((size_of::<GroundTruth>(), align_of::<GroundTruth>()), (104, 8));
     }
 
@@ -325,7 +330,7 @@ mod tests {
         assert_eq!(core::mem::offset_of!(SensorSample, t_meas_ns), 8);
         assert_eq!(core::mem::offset_of!(SensorSample, state), 24);
         assert_eq!(core::mem::offset_of!(ControlQueue, controls), 56);
-        assert_eq!(core::mem::offset_of!(ControlPlan, controls), 72);
+        assert_eq!(core::mem::offset_of!(ControlPlan, controls), 80);
         assert_eq!(core::mem::offset_of!(StateEstimate, flags), 88);
     }
 

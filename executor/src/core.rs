@@ -95,6 +95,7 @@ struct LastValid {
     control: Control,
     valid_until_ns: u64,
     src_seq: u64,
+    src_t_ns: u64,
     slot_t_ns: u64,
 }
 
@@ -116,8 +117,8 @@ impl ExecutorCore {
         &self.cfg
     }
 
-    /// Decides the actuation of the period whose deadline is `deadline_ns`, at `now_ns`, from the newest
-    /// control queue (if any).
+    /// Decides the actuation of the period whose deadline is `deadline_ns`, woken at `now_ns`, from the
+    /// newest control queue (if any). `t_ns` is set to `now_ns`; the caller stamps it again once written.
     ///
     /// - a finite control in the slot that contains the deadline → DRIVE with it;
     /// - none, but the last valid slot ended no more than `max_staleness` ago → HOLD the last control;
@@ -128,6 +129,7 @@ impl ExecutorCore {
                 control: c,
                 valid_until_ns: t + q.dt_ns,
                 src_seq: q.seq,
+                src_t_ns: q.t_pub_ns,
                 slot_t_ns: t,
             })
         });
@@ -148,13 +150,14 @@ impl ExecutorCore {
         act.mode = mode;
         if let Some(lv) = chosen {
             act.src_seq = lv.src_seq;
-            act.src_t_ns = lv.slot_t_ns;
+            act.src_t_ns = lv.src_t_ns;
+            act.slot_t_ns = lv.slot_t_ns;
         }
         act.seq = self.seq;
         self.seq += 1;
         act.t_deadline_ns = deadline_ns;
+        act.t_wake_ns = now_ns;
         act.t_ns = now_ns;
-        act.jitter_ns = now_ns as i64 - deadline_ns as i64;
         act
     }
 
@@ -260,7 +263,7 @@ mod tests {
         assert_eq!(a.mode, BRAKE);
         assert_eq!(a.servo, 0.5);
         assert_eq!(a.brake_current, 20.0);
-        assert_eq!(a.jitter_ns, MS as i64);
+        assert_eq!(a.t_wake_ns - a.t_deadline_ns, MS);
         let mut buf = [0u8; 3 * MAX_FRAME];
         let n = encode_frames(&a, true, &mut buf);
         assert_eq!(

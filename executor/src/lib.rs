@@ -93,6 +93,7 @@ impl<L: VescLink> Executor<L> {
         let mut act = self.core.brake();
         act.t_ns = now_ns;
         act.t_deadline_ns = now_ns;
+        act.t_wake_ns = now_ns;
         for _ in 0..repeats.max(1) {
             self.send(&mut act, now_ns, log);
         }

@@ -127,7 +127,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
         let now = clock.now_ns();
-        let (act, telemetry) = exec.tick(have_queue.then_some(&queue), deadline, now, &mut |m| log(m));
+        let (mut act, telemetry) = exec.tick(have_queue.then_some(&queue), deadline, now, &mut |m| log(m));
+        act.t_ns = clock.now_ns();
         let sent = [act_pub.send(&act).err(), telemetry.and_then(|t| tel_pub.send(&t).err())];
         for e in sent.into_iter().flatten() {
             ipc_errors += 1;
