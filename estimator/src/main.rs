@@ -1,0 +1,110 @@
+//! `fkd-estimator`: sensor samples in, state estimates out (event-driven, at the sensor rate).
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use clap::Parser;
+use fkd_common::clock::{Clock, MonotonicClock};
+use fkd_common::config::{ConfigFile, IpcConfig};
+use fkd_common::ipc::{self, Pub, Sub};
+use fkd_common::{SensorSample, StateEstimate};
+use fkd_estimator::{EstimatorConfig, EstimatorCore};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fkd-estimator",
+    version,
+    about = "State estimator: <prefix>/sensor -> <prefix>/state (measurement-time stamped, continuous heading)",
+    long_about = "State estimator. Reads pose + body-twist samples from <prefix>/sensor (a tracking camera driver, \
+or fkd-sim) and publishes one state estimate per valid sample on <prefix>/state, stamped with the measurement \
+time; the service keeps the last 5 s for subscribers that join late. Heading is continuous (unwrapped). \
+Non-finite, out-of-order, duplicate and future-stamped samples are dropped and counted; a sensor dropout \
+publishes STALE estimates instead of repeating the last one as fresh."
+)]
+struct Args {
+    /// Configuration override file (only the keys you change); may be given several times.
+    #[arg(long = "config", value_name = "FILE")]
+    configs: Vec<PathBuf>,
+    /// Service-name prefix (overrides [ipc].prefix).
+    #[arg(long, value_name = "PREFIX")]
+    ipc_prefix: Option<String>,
+}
+
+fn main() {
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("fkd-estimator: error: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg = ConfigFile::load(&args.configs)?;
+    if let Some(p) = &args.ipc_prefix {
+        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
+    }
+    let est_cfg: EstimatorConfig = cfg.section("estimator")?;
+    est_cfg.validate()?;
+    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
+
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+    let node = ipc::node("fkd-estimator")?;
+    let sensor: Sub<SensorSample> = Sub::new(&node, &ipc_cfg.prefix, &ipc::SENSOR)?;
+    let state_pub: Pub<StateEstimate> = Pub::new(&node, &ipc_cfg.prefix, &ipc::STATE)?;
+    let mut core = EstimatorCore::new(&est_cfg);
+    let clock = MonotonicClock;
+    eprintln!("fkd-estimator: {} -> {}", sensor.service(), state_pub.service());
+
+    let mut errors = 0u64;
+    let mut report = |e: &dyn std::fmt::Display| {
+        errors += 1;
+        if errors.is_power_of_two() {
+            eprintln!("fkd-estimator: warning: {e} ({errors} so far)");
+        }
+    };
+    // Polling at 0.5 ms: at most 0.5 ms added to the hop, far below the 5 ms sensor period.
+    let poll_ns = 500_000;
+    while !stop.load(Ordering::Relaxed) {
+        let mut got = false;
+        loop {
+            match sensor.recv() {
+                Ok(Some(s)) => {
+                    got = true;
+                    if let Ok(e) = core.on_sample(&s, clock.now_ns()) {
+                        if let Err(err) = state_pub.send(&e) {
+                            report(&err);
+                        }
+                    }
+                }
+                Ok(None) => break,
+                Err(err) => {
+                    report(&err);
+                    break;
+                }
+            }
+        }
+        if !got {
+            if let Some(e) = core.on_idle(clock.now_ns()) {
+                if e.seq == 0 || core.stats().stale_published == 1 {
+                    eprintln!(
+                        "fkd-estimator: sensor silent for {} ms: publishing STALE estimates",
+                        est_cfg.stale_after_s * 1e3
+                    );
+                }
+                if let Err(err) = state_pub.send(&e) {
+                    report(&err);
+                }
+            }
+        }
+        clock.sleep_until(clock.now_ns() + poll_ns);
+    }
+    let s = core.stats();
+    eprintln!(
+        "fkd-estimator: stopped: {} estimates ({} stale), dropped {} non-finite, {} out of order, {} duplicates, {} from the future; {} sensor samples never arrived",
+        s.published, s.stale_published, s.non_finite, s.out_of_order, s.duplicates, s.from_the_future, s.sensor_gaps
+    );
+    Ok(())
+}
