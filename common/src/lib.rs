@@ -5,6 +5,7 @@ pub mod clock;
 pub mod config;
 pub mod ipc;
 pub mod messages;
+pub mod record;
 pub mod vesc;
 
 pub use messages::*;

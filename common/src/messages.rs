@@ -12,6 +12,7 @@
 //! - REP-103 frames and SI units: state `(x, y, theta, vx, vy, omega)` with `vx, vy` in the body frame,
 //!   control `(v, omega)`.
 
+use bincode::{Decode, Encode};
 use iceoryx2::prelude::ZeroCopySend;
 
 /// The largest number of control steps a plan or queue can carry (5 s at tau = 0.05 s).
@@ -24,7 +25,7 @@ pub const CONTROL_DIM: usize = 2;
 
 /// A pose and body twist of the car: `x, y` [m] in the world frame, `theta` [rad] counter-clockwise,
 /// `vx, vy` [m/s] in the body frame (x forward, y left), `omega` [rad/s].
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::State")]
 #[repr(C)]
 pub struct State {
@@ -49,7 +50,7 @@ impl State {
 }
 
 /// A control: commanded forward speed `v` [m/s] and commanded angular velocity `omega` [rad/s].
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::Control")]
 #[repr(C)]
 pub struct Control {
@@ -66,7 +67,7 @@ impl Control {
 /// One measurement of the car's pose and body twist, as a tracking camera or motion-capture driver
 /// publishes it. `t_meas_ns` is when it was measured; `t_pub_ns` when it was published (later by the
 /// sensor latency epsilon).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::SensorSample")]
 #[repr(C)]
 pub struct SensorSample {
@@ -77,7 +78,7 @@ pub struct SensorSample {
 }
 
 /// VESC telemetry decoded from a `GET_VALUES` reply.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::VescTelemetry")]
 #[repr(C)]
 pub struct VescTelemetry {
@@ -110,7 +111,7 @@ pub mod estimate_flags {
 }
 
 /// The state estimator's output: the state at `t_ns` (the measurement time, not the publish time).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::StateEstimate")]
 #[repr(C)]
 pub struct StateEstimate {
@@ -135,7 +136,7 @@ pub mod plan_status {
 
 /// The optimizer's output: controls from the origin state xi, the states the model predicts for them, and
 /// the solve statistics.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::ControlPlan")]
 #[repr(C)]
 pub struct ControlPlan {
@@ -184,7 +185,7 @@ impl Default for ControlPlan {
 
 /// The updater's output, the executor's input: controls with absolute slot times. Slot `i` covers
 /// `[t_start_ns + i*dt_ns, t_start_ns + (i+1)*dt_ns)`. A new queue replaces the previous one whole.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::ControlQueue")]
 #[repr(C)]
 pub struct ControlQueue {
@@ -250,7 +251,7 @@ pub mod actuation_mode {
 
 /// The executor's record of what it actually sent to the VESC in one period, after limits: the training
 /// label of the learning pipeline.
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::Actuation")]
 #[repr(C)]
 pub struct Actuation {
@@ -281,7 +282,7 @@ pub struct Actuation {
 }
 
 /// The simulator's ground truth (for evaluation only, never for control).
-#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend, Encode, Decode)]
 #[type_name("fkd::GroundTruth")]
 #[repr(C)]
 pub struct GroundTruth {
