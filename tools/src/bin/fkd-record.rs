@@ -1,0 +1,217 @@
+//! `fkd-record`: records every stream to one crash-safe file; exports it to CSV; summarizes it.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use clap::{Parser, Subcommand};
+use fkd_common::clock::{ns_to_s, s_to_ns, Clock, MonotonicClock};
+use fkd_common::config::{ConfigFile, IpcConfig};
+use fkd_common::ipc::{self, Sub, TopicType};
+use fkd_common::record::{Header, Reader, SeqCount, Stream, Writer, FORMAT_VERSION};
+use fkd_common::*;
+
+#[derive(Parser, Debug)]
+#[command(name = "fkd-record", version, about = "Record every stream to one file; export it to CSV; summarize it")]
+struct Args {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Record sensor, state, telemetry, actuation, plan, queue and ground truth (when present) to FILE until
+    /// SIGINT/SIGTERM or --duration; prints per stream how many samples were written and how many missed.
+    Record {
+        /// Output file (conventionally *.fkdlog).
+        #[arg(long, value_name = "FILE")]
+        out: PathBuf,
+        /// Stop after this many seconds.
+        #[arg(long, value_name = "SECONDS")]
+        duration: Option<f64>,
+        /// Configuration override file; may be given several times (recorded in the header).
+        #[arg(long = "config", value_name = "FILE")]
+        configs: Vec<PathBuf>,
+        /// Service-name prefix (overrides [ipc].prefix).
+        #[arg(long, value_name = "PREFIX")]
+        ipc_prefix: Option<String>,
+    },
+    /// Write one CSV per stream into DIR (numpy: genfromtxt(path, delimiter=",", names=True)). A file cut
+    /// short by a crash exports everything up to its last complete record.
+    Export {
+        /// The recording.
+        file: PathBuf,
+        /// Output directory.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
+    /// Print the header and per-stream counts of a recording.
+    Info {
+        /// The recording.
+        file: PathBuf,
+    },
+}
+
+fn main() {
+    let r = match Args::parse().cmd {
+        Cmd::Record { out, duration, configs, ipc_prefix } => record(out, duration, configs, ipc_prefix),
+        Cmd::Export { file, out } => export(file, out),
+        Cmd::Info { file } => info(file),
+    };
+    if let Err(e) = r {
+        eprintln!("fkd-record: error: {e}");
+        std::process::exit(1);
+    }
+}
+
+struct Tap<T: TopicType> {
+    stream: Stream,
+    sub: Sub<T>,
+    count: SeqCount,
+}
+
+impl<T: TopicType + bincode::Encode> Tap<T> {
+    fn new(node: &ipc::Node, prefix: &str, topic: &ipc::Topic, stream: Stream) -> Result<Self, ipc::IpcError> {
+        Ok(Self { stream, sub: Sub::new(node, prefix, topic)?, count: SeqCount::default() })
+    }
+    /// Writes everything pending; returns how many.
+    fn drain(&mut self, w: &mut Writer, seq: impl Fn(&T) -> u64) -> Result<usize, Box<dyn std::error::Error>> {
+        let mut n = 0;
+        while let Some(m) = self.sub.recv()? {
+            w.write(self.stream, &m)?;
+            self.count.observe(seq(&m));
+            n += 1;
+        }
+        Ok(n)
+    }
+}
+
+fn summary_line(name: &str, c: &SeqCount) -> String {
+    format!("  {name:<10} {:>9} written {:>7} missed {:>4} publisher restarts", c.written, c.missed, c.restarts)
+}
+
+fn record(
+    out: PathBuf,
+    duration: Option<f64>,
+    configs: Vec<PathBuf>,
+    ipc_prefix: Option<String>,
+) -> Result<(), Box<dyn std::error::Error>> {
+    let mut cfg = ConfigFile::load(&configs)?;
+    if let Some(p) = &ipc_prefix {
+        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
+    }
+    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+    let clock = MonotonicClock;
+    let start = clock.now_ns();
+    let header = Header {
+        format_version: FORMAT_VERSION,
+        start_t_ns: start,
+        start_unix_s: std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs_f64())
+            .unwrap_or(0.0),
+        writer: format!("fkd-record {}", env!("CARGO_PKG_VERSION")),
+        prefix: ipc_cfg.prefix.clone(),
+        config_toml: cfg.to_toml(),
+    };
+    let mut w = Writer::create(&out, &header)?;
+    let node = ipc::node("fkd-record")?;
+    let p = ipc_cfg.prefix.as_str();
+    let mut sensor = Tap::<SensorSample>::new(&node, p, &ipc::SENSOR, Stream::Sensor)?;
+    let mut telemetry = Tap::<VescTelemetry>::new(&node, p, &ipc::TELEMETRY, Stream::Telemetry)?;
+    let mut state = Tap::<StateEstimate>::new(&node, p, &ipc::STATE, Stream::State)?;
+    let mut plan = Tap::<ControlPlan>::new(&node, p, &ipc::PLAN, Stream::Plan)?;
+    let mut queue = Tap::<ControlQueue>::new(&node, p, &ipc::QUEUE, Stream::Queue)?;
+    let mut actuation = Tap::<Actuation>::new(&node, p, &ipc::ACTUATION, Stream::Actuation)?;
+    let mut truth = Tap::<GroundTruth>::new(&node, p, &ipc::TRUTH, Stream::Truth)?;
+    eprintln!("fkd-record: recording {p}/* to {}", out.display());
+    let end = duration.map(|d| start + s_to_ns(d));
+    let mut last_flush = start;
+    while !stop.load(Ordering::Relaxed) {
+        let now = clock.now_ns();
+        if end.is_some_and(|e| now >= e) {
+            break;
+        }
+        sensor.drain(&mut w, |m| m.seq)?;
+        telemetry.drain(&mut w, |m| m.seq)?;
+        state.drain(&mut w, |m| m.seq)?;
+        plan.drain(&mut w, |m| m.seq)?;
+        queue.drain(&mut w, |m| m.seq)?;
+        actuation.drain(&mut w, |m| m.seq)?;
+        truth.drain(&mut w, |m| m.seq)?;
+        if now - last_flush >= 100_000_000 {
+            w.flush()?;
+            last_flush = now;
+        }
+        clock.sleep_until(clock.now_ns() + 1_000_000);
+    }
+    w.flush()?;
+    eprintln!(
+        "fkd-record: stopped after {:.1} s, {:.1} MB in {}:",
+        ns_to_s(clock.now_ns() - start),
+        w.bytes() as f64 / 1e6,
+        out.display()
+    );
+    for (name, c) in [
+        ("sensor", sensor.count),
+        ("telemetry", telemetry.count),
+        ("state", state.count),
+        ("plan", plan.count),
+        ("queue", queue.count),
+        ("actuation", actuation.count),
+        ("truth", truth.count),
+    ] {
+        eprintln!("{}", summary_line(name, &c));
+    }
+    let missed: u64 =
+        [sensor.count, telemetry.count, state.count, plan.count, queue.count, actuation.count, truth.count]
+            .iter()
+            .map(|c| c.missed)
+            .sum();
+    eprintln!("fkd-record: {missed} samples missed in total");
+    Ok(())
+}
+
+fn export(file: PathBuf, out: PathBuf) -> Result<(), Box<dyn std::error::Error>> {
+    let s = fkd_tools::export::export(&file, &out)?;
+    eprintln!("fkd-record: exported {} to {}:", file.display(), out.display());
+    for (name, c) in &s.counts {
+        eprintln!("{}", summary_line(name, c));
+    }
+    if let Some(cut) = &s.cut {
+        eprintln!(
+            "fkd-record: note: the file ends early at byte {} ({}); everything before it was exported",
+            cut.offset, cut.reason
+        );
+    }
+    Ok(())
+}
+
+fn info(file: PathBuf) -> Result<(), Box<dyn std::error::Error>> {
+    let mut r = Reader::open(&file)?;
+    let h = r.header().clone();
+    let mut counts: std::collections::BTreeMap<&str, SeqCount> = Default::default();
+    let (mut first, mut last) = (u64::MAX, 0u64);
+    for rec in r.by_ref() {
+        counts.entry(rec.stream().name()).or_default().observe(rec.seq());
+        if let fkd_common::record::Record::Sensor(s) = &rec {
+            first = first.min(s.t_meas_ns);
+            last = last.max(s.t_meas_ns);
+        }
+    }
+    println!("{}: format {}, written by {}, prefix {:?}", file.display(), h.format_version, h.writer, h.prefix);
+    if last >= first && first != u64::MAX {
+        println!("sensor time span: {:.1} s", ns_to_s(last - first));
+    }
+    for (name, c) in &counts {
+        println!("{}", summary_line(name, c));
+    }
+    if let Some(cut) = r.cut() {
+        println!("ends early at byte {}: {}", cut.offset, cut.reason);
+    }
+    Ok(())
+}

@@ -1,0 +1,5 @@
+//! Optim-FKD tools: teleoperation (`fkd-teleop`), recording (`fkd-record`), the latency monitor
+//! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
+
+pub mod export;
+pub mod teleop;

@@ -1,0 +1,294 @@
+//! Teleoperation cores: the smooth random driving policy (data collection in simulation) and the gamepad
+//! mapping (a real car). Both turn a state into a control `(v, omega)`; the binary publishes it as a control
+//! queue through the executor's normal path.
+
+use fkd_common::config::Calibration;
+use fkd_common::{Control, ControlQueue, State, MAX_STEPS};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::Deserialize;
+
+/// `[teleop]`.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TeleopConfig {
+    pub rate_hz: f64,
+    pub horizon_s: f64,
+    pub max_state_age_s: f64,
+}
+
+/// `[teleop.random]`.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RandomConfig {
+    pub seed: u64,
+    pub v_max_mps: f64,
+    pub segment_min_s: f64,
+    pub segment_max_s: f64,
+    pub stop_probability: f64,
+    pub accel_min_mps2: f64,
+    pub accel_max_mps2: f64,
+    pub lat_accel_max_mps2: f64,
+    pub curvature_tau_s: f64,
+    pub arena_center_x: f64,
+    pub arena_center_y: f64,
+    pub arena_half_x: f64,
+    pub arena_half_y: f64,
+    pub margin_m: f64,
+    pub lookahead_s: f64,
+    pub return_speed_mps: f64,
+}
+
+/// `[teleop.gamepad]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GamepadConfig {
+    pub device: String,
+    pub throttle_axis: u8,
+    pub throttle_invert: bool,
+    pub steer_axis: u8,
+    pub steer_invert: bool,
+    pub deadman_button: u8,
+    pub v_max_mps: f64,
+    pub allow_reverse: bool,
+}
+
+fn wrap(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
+}
+
+/// A smooth random driving policy inside a rectangular arena: piecewise targets for speed and curvature,
+/// reached with random acceleration and first-order curvature smoothing, and a return mode that turns the
+/// car back towards the centre before the point `lookahead_s` ahead leaves the arena.
+#[derive(Debug, Clone)]
+pub struct RandomPolicy {
+    cfg: RandomConfig,
+    kappa_max: f64,
+    rng: StdRng,
+    v: f64,
+    kappa: f64,
+    v_target: f64,
+    kappa_target: f64,
+    accel: f64,
+    segment_left_s: f64,
+    returning: bool,
+    returns: u64,
+}
+
+impl RandomPolicy {
+    pub fn new(cfg: RandomConfig, cal: &Calibration) -> Self {
+        let kappa_max = cal.max_steer().tan() / cal.wheelbase_m;
+        Self {
+            cfg,
+            kappa_max,
+            rng: StdRng::seed_from_u64(cfg.seed),
+            v: 0.0,
+            kappa: 0.0,
+            v_target: 0.0,
+            kappa_target: 0.0,
+            accel: cfg.accel_min_mps2,
+            segment_left_s: 0.0,
+            returning: false,
+            returns: 0,
+        }
+    }
+
+    /// Times the policy had to steer back into the arena.
+    pub fn returns(&self) -> u64 {
+        self.returns
+    }
+
+    /// The largest curvature allowed at speed `v`: the steering limit, and the lateral-acceleration cap.
+    pub fn kappa_limit(&self, v: f64) -> f64 {
+        let v2 = v * v;
+        if v2 < 1e-6 {
+            self.kappa_max
+        } else {
+            self.kappa_max.min(self.cfg.lat_accel_max_mps2 / v2)
+        }
+    }
+
+    /// The control for the next `dt` seconds, given the car's state.
+    pub fn step(&mut self, s: &State, dt: f64) -> Control {
+        let c = self.cfg;
+        self.segment_left_s -= dt;
+        if self.segment_left_s <= 0.0 {
+            self.segment_left_s = self.rng.random_range(c.segment_min_s..=c.segment_max_s);
+            self.v_target =
+                if self.rng.random_bool(c.stop_probability) { 0.0 } else { self.rng.random_range(0.3..=c.v_max_mps) };
+            self.accel = self.rng.random_range(c.accel_min_mps2..=c.accel_max_mps2);
+            // Curvature targets spread over the whole allowed range (squared to favour gentle turns a bit).
+            let u: f64 = self.rng.random_range(-1.0..=1.0);
+            self.kappa_target = u * u.abs().sqrt();
+        }
+
+        // Arena: look ahead along the heading.
+        let ahead = c.lookahead_s * s.vx.max(self.v).max(0.5);
+        let (sn, cs) = s.theta.sin_cos();
+        let (ax, ay) = (s.x + ahead * cs, s.y + ahead * sn);
+        let inside = |x: f64, y: f64, m: f64| {
+            (x - c.arena_center_x).abs() < c.arena_half_x - m && (y - c.arena_center_y).abs() < c.arena_half_y - m
+        };
+        let to_centre = (c.arena_center_y - s.y).atan2(c.arena_center_x - s.x);
+        let heading_err = wrap(to_centre - s.theta);
+        if !self.returning && !inside(ax, ay, c.margin_m) {
+            self.returning = true;
+            self.returns += 1;
+        } else if self.returning && inside(ax, ay, c.margin_m) && heading_err.abs() < 0.5 {
+            self.returning = false;
+        }
+
+        let (v_goal, kappa_goal) = if self.returning {
+            let v = self.v_target.min(c.return_speed_mps).max(1.0);
+            let k = self.kappa_limit(v);
+            (v, (2.0 * heading_err).clamp(-k, k))
+        } else {
+            (self.v_target, self.kappa_target * self.kappa_limit(self.v_target.max(self.v)))
+        };
+        let dv = self.accel * dt;
+        self.v += (v_goal - self.v).clamp(-dv, dv);
+        let a = (dt / c.curvature_tau_s).min(1.0);
+        self.kappa += a * (kappa_goal - self.kappa);
+        let k = self.kappa_limit(self.v);
+        self.kappa = self.kappa.clamp(-k, k);
+        Control { v: self.v, omega: self.v * self.kappa }
+    }
+}
+
+/// The state of a gamepad: axes in [-1, 1] and buttons.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct PadState {
+    pub axes: [f64; 16],
+    pub buttons: [bool; 32],
+}
+
+impl PadState {
+    /// Applies one Linux joystick event (`struct js_event`: u32 time, i16 value, u8 type, u8 number).
+    pub fn apply(&mut self, ev: &[u8; 8]) {
+        let value = i16::from_le_bytes([ev[4], ev[5]]);
+        let kind = ev[6] & !0x80; // JS_EVENT_INIT marks the initial state
+        let n = ev[7] as usize;
+        match kind {
+            0x01 if n < self.buttons.len() => self.buttons[n] = value != 0,
+            0x02 if n < self.axes.len() => self.axes[n] = (value as f64 / 32767.0).clamp(-1.0, 1.0),
+            _ => {}
+        }
+    }
+}
+
+/// Gamepad → control: the deadman button must be held, else the control is a stop.
+pub fn gamepad_control(pad: &PadState, g: &GamepadConfig, cal: &Calibration) -> Control {
+    if !pad.buttons.get(g.deadman_button as usize).copied().unwrap_or(false) {
+        return Control::default();
+    }
+    let sign = |inv: bool| if inv { -1.0 } else { 1.0 };
+    let dead = |x: f64| if x.abs() < 0.05 { 0.0 } else { x };
+    let mut throttle = dead(pad.axes.get(g.throttle_axis as usize).copied().unwrap_or(0.0)) * sign(g.throttle_invert);
+    if !g.allow_reverse {
+        throttle = throttle.max(0.0);
+    }
+    let steer = dead(pad.axes.get(g.steer_axis as usize).copied().unwrap_or(0.0)) * sign(g.steer_invert);
+    let v = throttle * g.v_max_mps;
+    let kappa = steer * cal.max_steer().tan() / cal.wheelbase_m;
+    Control { v, omega: v * kappa }
+}
+
+/// A queue holding `c` from the current slot boundary for `slots` slots.
+pub fn constant_queue(seq: u64, now_ns: u64, tau_ns: u64, slots: usize, c: Control) -> ControlQueue {
+    let slots = slots.clamp(1, MAX_STEPS);
+    let mut q = ControlQueue {
+        seq,
+        t_pub_ns: now_ns,
+        t_start_ns: now_ns - now_ns % tau_ns,
+        dt_ns: tau_ns,
+        len: slots as u32,
+        ..Default::default()
+    };
+    q.controls[..slots].fill(c);
+    q
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_common::config::ConfigFile;
+
+    fn setup() -> (RandomConfig, Calibration) {
+        let c = ConfigFile::builtin();
+        (c.section("teleop.random").unwrap(), c.section("calibration").unwrap())
+    }
+
+    /// Drives an ideal unicycle with the policy's controls.
+    fn drive(p: &mut RandomPolicy, seconds: f64) -> Vec<(State, Control)> {
+        let dt = 0.05;
+        let mut s = State::default();
+        let mut out = Vec::new();
+        for _ in 0..(seconds / dt) as usize {
+            let c = p.step(&s, dt);
+            s.theta += c.omega * dt;
+            s.x += c.v * s.theta.cos() * dt;
+            s.y += c.v * s.theta.sin() * dt;
+            s.vx = c.v;
+            s.omega = c.omega;
+            out.push((s, c));
+        }
+        out
+    }
+
+    #[test]
+    fn covers_speeds_steering_and_braking_and_stays_in_the_arena() {
+        let (cfg, cal) = setup();
+        let mut p = RandomPolicy::new(cfg, &cal);
+        let run = drive(&mut p, 1800.0);
+        let vmax = run.iter().map(|(_, c)| c.v).fold(0.0, f64::max);
+        assert!(vmax >= 4.0, "max speed {vmax}");
+        let kmax = cal.max_steer().tan() / cal.wheelbase_m;
+        let low = run.iter().filter(|(_, c)| c.v > 0.3 && c.v < 1.5).map(|(_, c)| c.omega / c.v);
+        let (kmin_seen, kmax_seen) = low.fold((0.0f64, 0.0f64), |(a, b), k| (a.min(k), b.max(k)));
+        assert!(kmax_seen > 0.9 * kmax && kmin_seen < -0.9 * kmax, "curvature range {kmin_seen}..{kmax_seen}");
+        let brakes = run.windows(2).filter(|w| w[1].1.v < w[0].1.v - 0.1).count();
+        let stops = run.iter().filter(|(_, c)| c.v < 0.05).count();
+        assert!(brakes > 100 && stops > 100, "braking periods {brakes}, stopped periods {stops}");
+        // Speed bands all visited.
+        for band in [(0.0, 1.0), (1.0, 2.0), (2.0, 3.0), (3.0, 4.0)] {
+            let n = run.iter().filter(|(_, c)| c.v >= band.0 && c.v < band.1).count();
+            assert!(n > run.len() / 50, "band {band:?}: {n} periods");
+        }
+        for (s, _) in &run {
+            assert!(s.x.abs() < cfg.arena_half_x && s.y.abs() < cfg.arena_half_y, "left the arena at {s:?}");
+        }
+        assert!(p.returns() > 10);
+    }
+
+    #[test]
+    fn controls_are_smooth_and_seeded() {
+        let (cfg, cal) = setup();
+        let a = drive(&mut RandomPolicy::new(cfg, &cal), 120.0);
+        let b = drive(&mut RandomPolicy::new(cfg, &cal), 120.0);
+        assert_eq!(a.iter().map(|x| x.1).collect::<Vec<_>>(), b.iter().map(|x| x.1).collect::<Vec<_>>());
+        for w in a.windows(2) {
+            assert!((w[1].1.v - w[0].1.v).abs() <= cfg.accel_max_mps2 * 0.05 + 1e-9);
+        }
+    }
+
+    #[test]
+    fn gamepad_needs_the_deadman_button() {
+        let c = ConfigFile::builtin();
+        let g: GamepadConfig = c.section("teleop.gamepad").unwrap();
+        let cal: Calibration = c.section("calibration").unwrap();
+        let mut pad = PadState::default();
+        let ev = |value: i16, kind: u8, n: u8| {
+            let v = value.to_le_bytes();
+            [0, 0, 0, 0, v[0], v[1], kind, n]
+        };
+        pad.apply(&ev(-32767, 0x02, 1)); // full forward
+        pad.apply(&ev(-16000, 0x02 | 0x80, 3)); // half left (init event)
+        assert_eq!(gamepad_control(&pad, &g, &cal), Control::default(), "no deadman: stop");
+        pad.apply(&ev(1, 0x01, 4));
+        let c = gamepad_control(&pad, &g, &cal);
+        assert!((c.v - 2.0).abs() < 1e-9 && c.omega > 0.0, "{c:?}");
+        pad.apply(&ev(0, 0x01, 4));
+        assert_eq!(gamepad_control(&pad, &g, &cal), Control::default());
+    }
+}
