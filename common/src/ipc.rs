@@ -80,12 +80,20 @@ pub fn service_name(prefix: &str, topic: &Topic) -> String {
     format!("{prefix}/{}", topic.name)
 }
 
-/// A node with iceoryx2's own signal handling disabled: processes install their own SIGINT/SIGTERM
-/// handlers with `signal-hook` (see DEPS.md).
+/// The node name of process `name` in the system with service prefix `prefix`: `name@prefix`, so the
+/// monitor can tell the nodes of one system from another's.
+pub fn node_name(name: &str, prefix: &str) -> String {
+    format!("{name}@{prefix}")
+}
+
+/// A node named [`node_name`], with iceoryx2's own signal handling disabled: processes install their own
+/// SIGINT/SIGTERM handlers with `signal-hook` (see DEPS.md).
 ///
 /// iceoryx2's own log output is limited to errors unless `IOX2_LOG_LEVEL` says otherwise.
-pub fn node(name: &str) -> Result<Node, IpcError> {
+pub fn node(name: &str, prefix: &str) -> Result<Node, IpcError> {
     set_log_level_from_env_or(LogLevel::Error);
+    let full = node_name(name, prefix);
+    let name = full.as_str();
     let node_name: NodeName =
         name.try_into().map_err(|e| IpcError::BadName { name: name.to_string(), reason: format!("{e:?}") })?;
     NodeBuilder::new()

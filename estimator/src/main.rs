@@ -51,7 +51,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop))?;
     }
-    let node = ipc::node("fkd-estimator")?;
+    let node = ipc::node("fkd-estimator", &ipc_cfg.prefix)?;
     let sensor: Sub<SensorSample> = Sub::new(&node, &ipc_cfg.prefix, &ipc::SENSOR)?;
     let state_pub: Pub<StateEstimate> = Pub::new(&node, &ipc_cfg.prefix, &ipc::STATE)?;
     let mut core = EstimatorCore::new(&est_cfg);

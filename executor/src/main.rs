@@ -67,7 +67,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         signal_hook::flag::register(sig, Arc::clone(&stop))?;
     }
 
-    let node = ipc::node("fkd-executor")?;
+    let node = ipc::node("fkd-executor", &ipc_cfg.prefix)?;
     let queue_sub: Sub<ControlQueue> = Sub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
     let act_pub: Pub<Actuation> = Pub::new(&node, &ipc_cfg.prefix, &ipc::ACTUATION)?;
     let tel_pub: Pub<VescTelemetry> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TELEMETRY)?;

@@ -73,7 +73,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     }
 
     let mut pty = PtyLink::open(args.serial_link.as_deref())?;
-    let node = ipc::node("fkd-sim")?;
+    let node = ipc::node("fkd-sim", &ipc_cfg.prefix)?;
     let sensor_pub: Pub<SensorSample> = Pub::new(&node, &ipc_cfg.prefix, &ipc::SENSOR)?;
     let truth_pub: Pub<GroundTruth> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TRUTH)?;
     let mut csv = match &args.truth_csv {

@@ -29,7 +29,7 @@ fn constant_control_drives_the_expected_circle_and_the_watchdog_stops_the_car() 
     assert!(wait_for_path(&link, Duration::from_secs(10)), "sim did not create {link_s}:\n{}", sim.stderr());
     let mut ex = Proc::start("fkd-executor", &["--port", &link_s, "--ipc-prefix", &prefix]);
 
-    let node = ipc::node("e2e-closed-loop").unwrap();
+    let node = ipc::node("e2e-closed-loop", &prefix).unwrap();
     let q_pub: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE).unwrap();
     let truth_sub: Sub<GroundTruth> = Sub::new(&node, &prefix, &ipc::TRUTH).unwrap();
     let sensor_sub: Sub<SensorSample> = Sub::new(&node, &prefix, &ipc::SENSOR).unwrap();

@@ -25,7 +25,7 @@ fn the_executor_survives_a_missing_and_a_lost_port() {
     let prefix = unique_prefix("loss");
     let link = temp_path("vesc");
     let link_s = link.to_str().unwrap().to_string();
-    let node = ipc::node("e2e-serial-loss").unwrap();
+    let node = ipc::node("e2e-serial-loss", &prefix).unwrap();
     let acts: Sub<Actuation> = Sub::new(&node, &prefix, &ipc::ACTUATION).unwrap();
 
     // Executor first: no port yet.

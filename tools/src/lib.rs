@@ -2,4 +2,5 @@
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
 pub mod export;
+pub mod monitor;
 pub mod teleop;

@@ -9,12 +9,14 @@ use rand::{Rng, SeedableRng};
 use serde::Deserialize;
 
 /// `[teleop]`.
-#[derive(Debug, Clone, Copy, Deserialize)]
+#[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TeleopConfig {
     pub rate_hz: f64,
     pub horizon_s: f64,
     pub max_state_age_s: f64,
+    pub random: RandomConfig,
+    pub gamepad: GamepadConfig,
 }
 
 /// `[teleop.random]`.

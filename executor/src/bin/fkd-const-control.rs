@@ -70,7 +70,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop))?;
     }
-    let node = ipc::node("fkd-const-control")?;
+    let node = ipc::node("fkd-const-control", &ipc_cfg.prefix)?;
     let publisher: Pub<ControlQueue> = Pub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
     let clock = MonotonicClock;
     let start = clock.now_ns();

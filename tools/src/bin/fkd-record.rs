@@ -119,7 +119,7 @@ fn record(
         config_toml: cfg.to_toml(),
     };
     let mut w = Writer::create(&out, &header)?;
-    let node = ipc::node("fkd-record")?;
+    let node = ipc::node("fkd-record", &ipc_cfg.prefix)?;
     let p = ipc_cfg.prefix.as_str();
     let mut sensor = Tap::<SensorSample>::new(&node, p, &ipc::SENSOR, Stream::Sensor)?;
     let mut telemetry = Tap::<VescTelemetry>::new(&node, p, &ipc::TELEMETRY, Stream::Telemetry)?;

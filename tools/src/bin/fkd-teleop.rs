@@ -13,9 +13,7 @@ use fkd_common::config::{Calibration, ConfigFile, IpcConfig};
 use fkd_common::estimate_flags::VALID;
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{ControlQueue, StateEstimate};
-use fkd_tools::teleop::{
-    constant_queue, gamepad_control, GamepadConfig, PadState, RandomConfig, RandomPolicy, TeleopConfig,
-};
+use fkd_tools::teleop::{constant_queue, gamepad_control, PadState, RandomPolicy, TeleopConfig};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -75,7 +73,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, Arc::clone(&stop))?;
     }
-    let node = ipc::node("fkd-teleop")?;
+    let node = ipc::node("fkd-teleop", &ipc_cfg.prefix)?;
     let queue_pub: Pub<ControlQueue> = Pub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
     let state_sub: Sub<StateEstimate> = Sub::new(&node, &ipc_cfg.prefix, &ipc::STATE)?;
 
@@ -87,13 +85,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut deadlines = Deadlines::new(start, tau);
     let max_age = s_to_ns(t.max_state_age_s);
 
-    let mut random = if args.random {
-        let r: RandomConfig = cfg.section("teleop.random")?;
-        Some(RandomPolicy::new(r, &cal))
-    } else {
-        None
-    };
-    let pad_cfg: GamepadConfig = cfg.section("teleop.gamepad")?;
+    let mut random = if args.random { Some(RandomPolicy::new(t.random, &cal)) } else { None };
+    let pad_cfg = t.gamepad.clone();
     let mut pad = PadState::default();
     let mut device: Option<std::fs::File> = None;
     let mut next_open = 0u64;
