@@ -2,5 +2,6 @@
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
 pub mod export;
+pub mod lockstep;
 pub mod monitor;
 pub mod teleop;
