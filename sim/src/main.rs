@@ -30,8 +30,8 @@ struct Args {
     /// Create a symlink at PATH to the pseudo-terminal (e.g. /tmp/fkd-vesc), replacing a stale link.
     #[arg(long, value_name = "PATH")]
     serial_link: Option<PathBuf>,
-    /// Write ground truth at [sim].truth_hz as CSV: t,x,y,theta,vx,vy,omega,steer,erpm
-    /// (t in seconds of CLOCK_MONOTONIC, the clock of every message).
+    /// Append ground truth at [sim].truth_hz as CSV: t,x,y,theta,vx,vy,omega,steer,erpm
+    /// (t in seconds of CLOCK_MONOTONIC, the clock of every message; the header goes into an empty file).
     #[arg(long, value_name = "FILE")]
     truth_csv: Option<PathBuf>,
     /// Configuration override file (only the keys you change); may be given several times.
@@ -78,10 +78,17 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let truth_pub: Pub<GroundTruth> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TRUTH)?;
     let mut csv = match &args.truth_csv {
         Some(path) => {
-            let f = std::fs::File::create(path)
-                .map_err(|e| format!("cannot create --truth-csv {}: {e}", path.display()))?;
+            // Appended to, so a simulator restarted by the supervisor keeps the truth recorded before.
+            let f = std::fs::OpenOptions::new()
+                .create(true)
+                .append(true)
+                .open(path)
+                .map_err(|e| format!("cannot open --truth-csv {}: {e}", path.display()))?;
+            let empty = f.metadata().map(|m| m.len() == 0).unwrap_or(true);
             let mut w = std::io::BufWriter::new(f);
-            writeln!(w, "t,x,y,theta,vx,vy,omega,steer,erpm")?;
+            if empty {
+                writeln!(w, "t,x,y,theta,vx,vy,omega,steer,erpm")?;
+            }
             Some(w)
         }
         None => None,
