@@ -1,0 +1,48 @@
+//! Every tool answers --help, and a bad argument or configuration key is an error that names it.
+//! (Being an integration test of this package, it also makes `cargo test` build these binaries.)
+
+use std::process::Command;
+
+const TOOLS: [&str; 4] = [
+    env!("CARGO_BIN_EXE_fkd-teleop"),
+    env!("CARGO_BIN_EXE_fkd-record"),
+    env!("CARGO_BIN_EXE_fkd-monitor"),
+    env!("CARGO_BIN_EXE_fkd-collect-fast"),
+];
+
+#[test]
+fn every_tool_has_help() {
+    for t in TOOLS {
+        let out = Command::new(t).arg("--help").output().unwrap();
+        assert!(out.status.success(), "{t} --help");
+        assert!(String::from_utf8_lossy(&out.stdout).contains("Usage"), "{t}");
+    }
+}
+
+#[test]
+fn bad_inputs_are_named() {
+    let cfg = std::env::temp_dir().join(format!("fkd_tools_cli_{}.toml", std::process::id()));
+    std::fs::write(&cfg, "[teleop.random]\nv_max = 3.0\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-teleop"))
+        .args(["--random", "--duration", "0.1", "--config", cfg.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("teleop.random.v_max") && err.contains(cfg.to_str().unwrap()),
+        "{err}"
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-collect-fast"))
+        .args(["--minutes", "-1", "--out", "/tmp/x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--minutes"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-record"))
+        .args(["export", "/nonexistent.fkdlog", "--out", "/tmp/x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/nonexistent.fkdlog"), "{err}");
+    let _ = std::fs::remove_file(cfg);
+}
