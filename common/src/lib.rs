@@ -1,6 +1,7 @@
 //! Optim-FKD shared crate: the message types every process exchanges, service names, configuration, the
 //! clock, the VESC protocol codec.
 
+pub mod cli;
 pub mod clock;
 pub mod config;
 pub mod ipc;

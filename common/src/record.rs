@@ -79,6 +79,15 @@ pub struct Header {
     pub config_toml: String,
 }
 
+impl Header {
+    /// A header of the current format, stamped with the wall-clock time now.
+    pub fn new(writer: String, prefix: String, config_toml: String, start_t_ns: u64) -> Self {
+        let start_unix_s =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+        Self { format_version: FORMAT_VERSION, start_t_ns, start_unix_s, writer, prefix, config_toml }
+    }
+}
+
 /// One decoded record.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Record {

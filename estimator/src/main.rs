@@ -1,12 +1,10 @@
 //! `fkd-estimator`: sensor samples in, state estimates out (event-driven, at the sensor rate).
 
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{Clock, MonotonicClock};
-use fkd_common::config::{ConfigFile, IpcConfig};
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{SensorSample, StateEstimate};
 use fkd_estimator::{EstimatorConfig, EstimatorCore};
@@ -23,12 +21,8 @@ Non-finite, out-of-order, duplicate and future-stamped samples are dropped and c
 publishes STALE estimates instead of repeating the last one as fresh."
 )]
 struct Args {
-    /// Configuration override file (only the keys you change); may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn main() {
@@ -39,21 +33,14 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
+    let (cfg, prefix) = args.sys.load()?;
     let est_cfg: EstimatorConfig = cfg.section("estimator")?;
     est_cfg.validate()?;
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
-    let node = ipc::node("fkd-estimator", &ipc_cfg.prefix)?;
-    let sensor: Sub<SensorSample> = Sub::new(&node, &ipc_cfg.prefix, &ipc::SENSOR)?;
-    let state_pub: Pub<StateEstimate> = Pub::new(&node, &ipc_cfg.prefix, &ipc::STATE)?;
+    let stop = shutdown_flag()?;
+    let node = ipc::node("fkd-estimator", &prefix)?;
+    let sensor: Sub<SensorSample> = Sub::new(&node, &prefix, &ipc::SENSOR)?;
+    let state_pub: Pub<StateEstimate> = Pub::new(&node, &prefix, &ipc::STATE)?;
     let mut core = EstimatorCore::new(&est_cfg);
     let clock = MonotonicClock;
     eprintln!("fkd-estimator: {} -> {}", sensor.service(), state_pub.service());

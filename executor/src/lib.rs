@@ -23,7 +23,12 @@ pub struct ExecStats {
     pub brake_periods: u64,
     pub serial_errors: u64,
     pub telemetry: u64,
+    /// Replies dropped because more than `MAX_REPLIES` arrived within one period.
+    pub telemetry_overflow: u64,
 }
+
+/// Telemetry replies kept per period.
+pub const MAX_REPLIES: usize = 8;
 
 /// The executor's per-period IO around [`ExecutorCore`].
 pub struct Executor<L: VescLink> {
@@ -33,6 +38,9 @@ pub struct Executor<L: VescLink> {
     frames: [u8; 3 * MAX_FRAME],
     rx: [u8; 1024],
     telemetry_seq: u64,
+    /// Replies decoded in the current period (all of them are published, none is lost).
+    telemetry: [VescTelemetry; MAX_REPLIES],
+    n_telemetry: usize,
     /// The actuation seq and time of the newest GET_VALUES request.
     last_request: Option<(u64, u64)>,
     serial_was_ok: bool,
@@ -48,6 +56,8 @@ impl<L: VescLink> Executor<L> {
             frames: [0; 3 * MAX_FRAME],
             rx: [0; 1024],
             telemetry_seq: 0,
+            telemetry: [VescTelemetry::default(); MAX_REPLIES],
+            n_telemetry: 0,
             last_request: None,
             serial_was_ok: true,
             stats: ExecStats::default(),
@@ -74,18 +84,18 @@ impl<L: VescLink> Executor<L> {
         deadline_ns: u64,
         now_ns: u64,
         log: &mut impl FnMut(&str),
-    ) -> (Actuation, Option<VescTelemetry>) {
+    ) -> (Actuation, &[VescTelemetry]) {
         if let Some(msg) = self.link.maintain(now_ns) {
             log(&msg);
         }
-        let telemetry = self.read_telemetry(now_ns, log);
+        self.read_telemetry(now_ns, log);
         let mut act = self.core.step(queue, deadline_ns, now_ns);
         self.send(&mut act, now_ns, log);
         self.stats.periods += 1;
         if act.mode == BRAKE {
             self.stats.brake_periods += 1;
         }
-        (act, telemetry)
+        (act, &self.telemetry[..self.n_telemetry])
     }
 
     /// Brake with the servo centred (shutdown): writes the brake frames `repeats` times.
@@ -123,8 +133,8 @@ impl<L: VescLink> Executor<L> {
         }
     }
 
-    fn read_telemetry(&mut self, now_ns: u64, log: &mut impl FnMut(&str)) -> Option<VescTelemetry> {
-        let mut newest = None;
+    fn read_telemetry(&mut self, now_ns: u64, log: &mut impl FnMut(&str)) {
+        self.n_telemetry = 0;
         loop {
             let n = match self.link.read(&mut self.rx, now_ns) {
                 Ok(0) => break,
@@ -136,9 +146,16 @@ impl<L: VescLink> Executor<L> {
             };
             let (req_seq, req_t) = self.last_request.unwrap_or((0, 0));
             let seq = &mut self.telemetry_seq;
+            let (buf, count, stats) = (&mut self.telemetry, &mut self.n_telemetry, &mut self.stats);
             self.decoder.feed(&self.rx[..n], |payload| {
                 if let Ok(Packet::Values(v)) = Packet::decode(payload) {
-                    newest = Some(VescTelemetry {
+                    if *count == MAX_REPLIES {
+                        // More replies than requests in one period: keep the newest.
+                        buf.copy_within(1.., 0);
+                        *count -= 1;
+                        stats.telemetry_overflow += 1;
+                    }
+                    buf[*count] = VescTelemetry {
                         seq: *seq,
                         t_ns: now_ns,
                         src_seq: req_seq,
@@ -154,15 +171,13 @@ impl<L: VescLink> Executor<L> {
                         tachometer_abs: v.tachometer_abs,
                         fault_code: v.fault_code,
                         _pad: [0; 7],
-                    });
+                    };
+                    *count += 1;
                     *seq += 1;
+                    stats.telemetry += 1;
                 }
             });
         }
-        if newest.is_some() {
-            self.stats.telemetry += 1;
-        }
-        newest
     }
 }
 
@@ -218,9 +233,25 @@ mod tests {
         e.link_mut().to_read.extend(&[0xaa, 0x02]); // line noise first
         e.link_mut().to_read.extend(&buf[..n]);
         let (_, t) = e.tick(None, 50 * MS, 51 * MS, &mut |_| {});
-        let t = t.expect("a telemetry sample");
+        assert_eq!(t.len(), 1);
+        let t = t[0];
         assert_eq!((t.rpm, t.input_voltage, t.tachometer), (5536.0, 12.0, 42));
         assert_eq!((t.src_seq, t.src_t_ns, t.t_ns), (0, 0, 51 * MS));
+    }
+
+    #[test]
+    fn every_reply_of_a_period_is_kept_in_order() {
+        let mut e = exec();
+        let mut buf = [0u8; MAX_FRAME];
+        for rpm in [1.0, 2.0, 3.0] {
+            let n = Packet::Values(Values { rpm, ..Default::default() }).encode_frame(&mut buf).unwrap();
+            e.link_mut().to_read.extend(&buf[..n]);
+        }
+        let (_, t) = e.tick(None, 0, 0, &mut |_| {});
+        let got: Vec<(u64, f64)> = t.iter().map(|t| (t.seq, t.rpm)).collect();
+        assert_eq!(got, [(0, 1.0), (1, 2.0), (2, 3.0)]);
+        let (_, t) = e.tick(None, 50 * MS, 50 * MS, &mut |_| {});
+        assert!(t.is_empty());
     }
 
     #[test]

@@ -1,13 +1,12 @@
 //! `fkd-executor`: drives the VESC at a fixed rate from the control queue; brakes when no fresh control is
 //! there, when the serial port is lost, and on SIGINT/SIGTERM.
 
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, Clock, Deadlines, MonotonicClock};
-use fkd_common::config::{Calibration, ConfigFile, IpcConfig};
+use fkd_common::config::Calibration;
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{Actuation, ControlQueue, VescTelemetry, MAX_STEPS};
 use fkd_executor::core::{ExecutorConfig, ExecutorCore};
@@ -30,12 +29,8 @@ struct Args {
     /// Serial port of the VESC (e.g. /dev/ttyACM0, or the simulator's --serial-link).
     #[arg(long, value_name = "PATH")]
     port: String,
-    /// Configuration override file (only the keys you change); may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn log(msg: &str) {
@@ -53,24 +48,17 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
+    let (cfg, prefix) = args.sys.load()?;
     let ex_cfg: ExecutorConfig = cfg.section("executor")?;
     ex_cfg.validate()?;
     let cal: Calibration = cfg.section("calibration")?;
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
+    let stop = shutdown_flag()?;
 
-    let node = ipc::node("fkd-executor", &ipc_cfg.prefix)?;
-    let queue_sub: Sub<ControlQueue> = Sub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
-    let act_pub: Pub<Actuation> = Pub::new(&node, &ipc_cfg.prefix, &ipc::ACTUATION)?;
-    let tel_pub: Pub<VescTelemetry> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TELEMETRY)?;
+    let node = ipc::node("fkd-executor", &prefix)?;
+    let queue_sub: Sub<ControlQueue> = Sub::new(&node, &prefix, &ipc::QUEUE)?;
+    let act_pub: Pub<Actuation> = Pub::new(&node, &prefix, &ipc::ACTUATION)?;
+    let tel_pub: Pub<VescTelemetry> = Pub::new(&node, &prefix, &ipc::TELEMETRY)?;
 
     let link = SerialLink::new(&args.port, ex_cfg.baud, ex_cfg.reconnect_min_s, ex_cfg.reconnect_max_s);
     let mut exec = Executor::new(ExecutorCore::new(ex_cfg, cal), link);
@@ -129,8 +117,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         let now = clock.now_ns();
         let (mut act, telemetry) = exec.tick(have_queue.then_some(&queue), deadline, now, &mut |m| log(m));
         act.t_ns = clock.now_ns();
-        let sent = [act_pub.send(&act).err(), telemetry.and_then(|t| tel_pub.send(&t).err())];
-        for e in sent.into_iter().flatten() {
+        let sent = std::iter::once(act_pub.send(&act).err()).chain(telemetry.iter().map(|t| tel_pub.send(t).err()));
+        for e in sent.flatten() {
             ipc_errors += 1;
             if ipc_errors.is_power_of_two() {
                 log(&e.to_string());

@@ -3,12 +3,11 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, Clock, MonotonicClock, NS_PER_S};
-use fkd_common::config::{ConfigFile, IpcConfig};
 use fkd_common::ipc::{self, Pub};
 use fkd_common::{GroundTruth, SensorSample};
 use fkd_sim::pty::PtyLink;
@@ -34,12 +33,8 @@ struct Args {
     /// (t in seconds of CLOCK_MONOTONIC, the clock of every message; the header goes into an empty file).
     #[arg(long, value_name = "FILE")]
     truth_csv: Option<PathBuf>,
-    /// Configuration override file (only the keys you change); may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
@@ -56,26 +51,19 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
+    let (cfg, prefix) = args.sys.load()?;
     let params = SimParams::from_config(&cfg)?;
     if args.physics_report {
         print!("{}", fkd_sim::report::physics_report(&params));
         return Ok(());
     }
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
+    let stop = shutdown_flag()?;
 
     let mut pty = PtyLink::open(args.serial_link.as_deref())?;
-    let node = ipc::node("fkd-sim", &ipc_cfg.prefix)?;
-    let sensor_pub: Pub<SensorSample> = Pub::new(&node, &ipc_cfg.prefix, &ipc::SENSOR)?;
-    let truth_pub: Pub<GroundTruth> = Pub::new(&node, &ipc_cfg.prefix, &ipc::TRUTH)?;
+    let node = ipc::node("fkd-sim", &prefix)?;
+    let sensor_pub: Pub<SensorSample> = Pub::new(&node, &prefix, &ipc::SENSOR)?;
+    let truth_pub: Pub<GroundTruth> = Pub::new(&node, &prefix, &ipc::TRUTH)?;
     let mut csv = match &args.truth_csv {
         Some(path) => {
             // Appended to, so a simulator restarted by the supervisor keeps the truth recorded before.
@@ -101,8 +89,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         "fkd-sim: VESC on {}{}; services {}/sensor, {}/truth; physics {} Hz, sensor {} Hz, latency {} ms",
         pty.slave_path(),
         args.serial_link.as_ref().map(|l| format!(" (linked at {})", l.display())).unwrap_or_default(),
-        ipc_cfg.prefix,
-        ipc_cfg.prefix,
+        prefix,
+        prefix,
         params.physics_hz,
         params.sensor_hz,
         params.sensor_latency_s * 1e3

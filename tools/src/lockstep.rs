@@ -102,7 +102,7 @@ impl Lockstep {
         let tel: TeleopConfig = cfg.section("teleop")?;
         let tau_ns = ex_cfg.period_ns();
         let tick_ns = 1_000_000;
-        if tau_ns % tick_ns != 0 {
+        if !tau_ns.is_multiple_of(tick_ns) {
             return Err(LockstepError::Param(format!(
                 "executor.rate_hz = {}: the lockstep run needs a period that is a whole number of milliseconds",
                 ex_cfg.rate_hz
@@ -194,9 +194,9 @@ impl Lockstep {
             self.stats.brake_periods += 1;
         }
         w.write(Stream::Actuation, &act)?;
-        if let Some(tel) = tel {
+        for t in tel {
             self.stats.telemetry += 1;
-            w.write(Stream::Telemetry, &tel)?;
+            w.write(Stream::Telemetry, t)?;
         }
         let link = self.exec.link_mut();
         self.world.on_serial(&link.to_vesc, t, &mut |r| link.from_vesc.extend(r));

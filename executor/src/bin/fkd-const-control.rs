@@ -2,13 +2,11 @@
 //! the updater publishes plans. A calibration check for a real car (it should drive a circle of radius
 //! v / omega) and the driver of the first closed-loop demo.
 
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, Deadlines, MonotonicClock};
-use fkd_common::config::{ConfigFile, IpcConfig};
 use fkd_common::ipc::{self, Pub};
 use fkd_common::{Control, ControlQueue, MAX_STEPS};
 
@@ -35,12 +33,8 @@ struct Args {
     /// How far ahead each queue reaches [s] (at most 5 s).
     #[arg(long, default_value_t = 0.5)]
     horizon: f64,
-    /// Configuration override file; may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn main() {
@@ -57,21 +51,14 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     if !(args.duration.is_finite() && args.duration > 0.0) {
         return Err(format!("--duration {}: expected a positive number of seconds", args.duration).into());
     }
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
+    let (cfg, prefix) = args.sys.load()?;
     let ex: fkd_executor::core::ExecutorConfig = cfg.section("executor")?;
     let tau = ex.period_ns();
     let slots = ((args.horizon / (tau as f64 * 1e-9)).round() as usize).clamp(1, MAX_STEPS);
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
-    let node = ipc::node("fkd-const-control", &ipc_cfg.prefix)?;
-    let publisher: Pub<ControlQueue> = Pub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
+    let stop = shutdown_flag()?;
+    let node = ipc::node("fkd-const-control", &prefix)?;
+    let publisher: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE)?;
     let clock = MonotonicClock;
     let start = clock.now_ns();
     let end = start + s_to_ns(args.duration);

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
+use fkd_common::cli::SystemArgs;
 use fkd_common::clock::MonotonicClock;
-use fkd_common::config::{ConfigFile, IpcConfig};
-use fkd_common::record::{Header, Writer, FORMAT_VERSION};
+use fkd_common::record::{Header, Writer};
 use fkd_tools::lockstep::Lockstep;
 
 #[derive(Parser, Debug)]
@@ -30,9 +30,8 @@ struct Args {
     /// Seed: sets [teleop.random].seed to N and [sim].seed to N + 1.
     #[arg(long)]
     seed: Option<u64>,
-    /// Configuration override file (e.g. another car's [sim]); may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn main() {
@@ -46,26 +45,20 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     if !(args.minutes.is_finite() && args.minutes > 0.0) {
         return Err(format!("--minutes {}: expected a positive number", args.minutes).into());
     }
-    let mut cfg = ConfigFile::load(&args.configs)?;
+    let (mut cfg, prefix) = args.sys.load()?;
     if let Some(s) = args.seed {
         cfg.set("teleop.random.seed", toml::Value::Integer(s as i64), "--seed")?;
         cfg.set("sim.seed", toml::Value::Integer(s as i64 + 1), "--seed")?;
     }
-    let ipc: IpcConfig = cfg.section("ipc")?;
     // Simulated time starts at the real monotonic time, so the timestamps look like a live run's.
     let start = MonotonicClock::now();
     let mut sys = Lockstep::new(&cfg, start)?;
-    let header = Header {
-        format_version: FORMAT_VERSION,
-        start_t_ns: start,
-        start_unix_s: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs_f64())
-            .unwrap_or(0.0),
-        writer: format!("fkd-collect-fast {} (lockstep, simulated time)", env!("CARGO_PKG_VERSION")),
-        prefix: ipc.prefix,
-        config_toml: cfg.to_toml(),
-    };
+    let header = Header::new(
+        format!("fkd-collect-fast {} (lockstep, simulated time)", env!("CARGO_PKG_VERSION")),
+        prefix,
+        cfg.to_toml(),
+        start,
+    );
     let mut w = Writer::create(&args.out, &header)?;
     let wall = Instant::now();
     let total_s = args.minutes * 60.0;

@@ -3,14 +3,12 @@
 //! iterations, control-queue depth and staleness, executor jitter and watchdog state, and dead nodes.
 
 use std::io::Write;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 use std::time::Duration;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
-use fkd_common::config::{ConfigFile, IpcConfig};
 use fkd_common::ipc::{self, Sub};
 use fkd_common::*;
 use fkd_tools::monitor::{MonitorCore, Nominal, Report};
@@ -41,12 +39,8 @@ struct Args {
     /// Stop after this many seconds.
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
-    /// Configuration override file; may be given several times (nominal rates come from it).
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn main() {
@@ -115,11 +109,7 @@ fn nodes(prefix: &str) -> (Vec<String>, Vec<String>) {
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
+    let (cfg, prefix) = args.sys.load()?;
     let sim: toml::Table = cfg.section("sim")?;
     let ex: toml::Table = cfg.section("executor")?;
     let nominal = Nominal {
@@ -129,11 +119,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     if !(args.window > 0.0 && args.period > 0.0) {
         return Err("--window and --period must be > 0".into());
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
-    let p = ipc_cfg.prefix.as_str();
+    let stop = shutdown_flag()?;
+    let p = prefix.as_str();
     let node = ipc::node("fkd-monitor", p)?;
     let subs = Subs {
         sensor: Sub::new(&node, p, &ipc::SENSOR)?,

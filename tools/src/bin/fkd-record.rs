@@ -1,14 +1,13 @@
 //! `fkd-record`: records every stream to one crash-safe file; exports it to CSV; summarizes it.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::{Parser, Subcommand};
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, s_to_ns, Clock, MonotonicClock};
-use fkd_common::config::{ConfigFile, IpcConfig};
 use fkd_common::ipc::{self, Sub, TopicType};
-use fkd_common::record::{Header, Reader, SeqCount, Stream, Writer, FORMAT_VERSION};
+use fkd_common::record::{Header, Reader, SeqCount, Stream, Writer};
 use fkd_common::*;
 
 #[derive(Parser, Debug)]
@@ -29,12 +28,8 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
-        /// Configuration override file; may be given several times (recorded in the header).
-        #[arg(long = "config", value_name = "FILE")]
-        configs: Vec<PathBuf>,
-        /// Service-name prefix (overrides [ipc].prefix).
-        #[arg(long, value_name = "PREFIX")]
-        ipc_prefix: Option<String>,
+        #[command(flatten)]
+        sys: SystemArgs,
     },
     /// Write one CSV per stream into DIR (numpy: genfromtxt(path, delimiter=",", names=True)). A file cut
     /// short by a crash exports everything up to its last complete record.
@@ -54,7 +49,7 @@ enum Cmd {
 
 fn main() {
     let r = match Args::parse().cmd {
-        Cmd::Record { out, duration, configs, ipc_prefix } => record(out, duration, configs, ipc_prefix),
+        Cmd::Record { out, duration, sys } => record(out, duration, sys),
         Cmd::Export { file, out } => export(file, out),
         Cmd::Info { file } => info(file),
     };
@@ -90,37 +85,15 @@ fn summary_line(name: &str, c: &SeqCount) -> String {
     format!("  {name:<10} {:>9} written {:>7} missed {:>4} publisher restarts", c.written, c.missed, c.restarts)
 }
 
-fn record(
-    out: PathBuf,
-    duration: Option<f64>,
-    configs: Vec<PathBuf>,
-    ipc_prefix: Option<String>,
-) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&configs)?;
-    if let Some(p) = &ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
+fn record(out: PathBuf, duration: Option<f64>, sys: SystemArgs) -> Result<(), Box<dyn std::error::Error>> {
+    let (cfg, prefix) = sys.load()?;
+    let stop = shutdown_flag()?;
     let clock = MonotonicClock;
     let start = clock.now_ns();
-    let header = Header {
-        format_version: FORMAT_VERSION,
-        start_t_ns: start,
-        start_unix_s: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs_f64())
-            .unwrap_or(0.0),
-        writer: format!("fkd-record {}", env!("CARGO_PKG_VERSION")),
-        prefix: ipc_cfg.prefix.clone(),
-        config_toml: cfg.to_toml(),
-    };
+    let header = Header::new(format!("fkd-record {}", env!("CARGO_PKG_VERSION")), prefix.clone(), cfg.to_toml(), start);
     let mut w = Writer::create(&out, &header)?;
-    let node = ipc::node("fkd-record", &ipc_cfg.prefix)?;
-    let p = ipc_cfg.prefix.as_str();
+    let node = ipc::node("fkd-record", &prefix)?;
+    let p = prefix.as_str();
     let mut sensor = Tap::<SensorSample>::new(&node, p, &ipc::SENSOR, Stream::Sensor)?;
     let mut telemetry = Tap::<VescTelemetry>::new(&node, p, &ipc::TELEMETRY, Stream::Telemetry)?;
     let mut state = Tap::<StateEstimate>::new(&node, p, &ipc::STATE, Stream::State)?;

@@ -3,13 +3,12 @@
 
 use std::io::Read;
 use std::os::unix::fs::OpenOptionsExt;
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
+use std::sync::atomic::Ordering;
 
 use clap::Parser;
+use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, Deadlines, MonotonicClock};
-use fkd_common::config::{Calibration, ConfigFile, IpcConfig};
+use fkd_common::config::Calibration;
 use fkd_common::estimate_flags::VALID;
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{ControlQueue, StateEstimate};
@@ -39,12 +38,8 @@ struct Args {
     /// Random policy seed (overrides [teleop.random].seed).
     #[arg(long)]
     seed: Option<u64>,
-    /// Configuration override file; may be given several times.
-    #[arg(long = "config", value_name = "FILE")]
-    configs: Vec<PathBuf>,
-    /// Service-name prefix (overrides [ipc].prefix).
-    #[arg(long, value_name = "PREFIX")]
-    ipc_prefix: Option<String>,
+    #[command(flatten)]
+    sys: SystemArgs,
 }
 
 fn main() {
@@ -55,27 +50,20 @@ fn main() {
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
-    let mut cfg = ConfigFile::load(&args.configs)?;
-    if let Some(p) = &args.ipc_prefix {
-        cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
-    }
+    let (mut cfg, prefix) = args.sys.load()?;
     if let Some(s) = args.seed {
         cfg.set("teleop.random.seed", toml::Value::Integer(s as i64), "--seed")?;
     }
     let t: TeleopConfig = cfg.section("teleop")?;
     let cal: Calibration = cfg.section("calibration")?;
-    let ipc_cfg: IpcConfig = cfg.section("ipc")?;
     if !(t.rate_hz > 0.0 && t.horizon_s > 0.0 && t.max_state_age_s > 0.0) {
         return Err("[teleop] rate_hz, horizon_s and max_state_age_s must be > 0".into());
     }
 
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop))?;
-    }
-    let node = ipc::node("fkd-teleop", &ipc_cfg.prefix)?;
-    let queue_pub: Pub<ControlQueue> = Pub::new(&node, &ipc_cfg.prefix, &ipc::QUEUE)?;
-    let state_sub: Sub<StateEstimate> = Sub::new(&node, &ipc_cfg.prefix, &ipc::STATE)?;
+    let stop = shutdown_flag()?;
+    let node = ipc::node("fkd-teleop", &prefix)?;
+    let queue_pub: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE)?;
+    let state_sub: Sub<StateEstimate> = Sub::new(&node, &prefix, &ipc::STATE)?;
 
     let clock = MonotonicClock;
     let tau = s_to_ns(1.0 / t.rate_hz);

@@ -1,0 +1,40 @@
+//! What every binary of the system shares on its command line: configuration override files and the
+//! service-name prefix, and the SIGINT/SIGTERM flag its loop watches.
+
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+use crate::config::{ConfigError, ConfigFile, IpcConfig};
+
+/// `--config FILE...` and `--ipc-prefix PREFIX`, flattened into each binary's arguments.
+#[derive(clap::Args, Debug, Clone, Default)]
+pub struct SystemArgs {
+    /// Configuration override file (only the keys you change); may be given several times.
+    #[arg(long = "config", value_name = "FILE")]
+    pub configs: Vec<PathBuf>,
+    /// Service-name prefix (overrides [ipc].prefix).
+    #[arg(long, value_name = "PREFIX")]
+    pub ipc_prefix: Option<String>,
+}
+
+impl SystemArgs {
+    /// The merged configuration (built-in default + override files + `--ipc-prefix`) and the prefix.
+    pub fn load(&self) -> Result<(ConfigFile, String), ConfigError> {
+        let mut cfg = ConfigFile::load(&self.configs)?;
+        if let Some(p) = &self.ipc_prefix {
+            cfg.set("ipc.prefix", toml::Value::String(p.clone()), "--ipc-prefix")?;
+        }
+        let ipc: IpcConfig = cfg.section("ipc")?;
+        Ok((cfg, ipc.prefix))
+    }
+}
+
+/// A flag set by SIGINT or SIGTERM: the process's loop stops (the executor brakes first) and exits 0.
+pub fn shutdown_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, Arc::clone(&stop))?;
+    }
+    Ok(stop)
+}
