@@ -20,24 +20,34 @@ pub struct Topic {
     pub name: &'static str,
     /// Samples the publisher keeps for subscribers that join late.
     pub history: usize,
-    /// Samples a subscriber can hold before the oldest is overwritten.
+    /// Samples a process's subscriber holds before the oldest is overwritten.
     pub buffer: usize,
+    /// Samples an observer's subscriber holds (recorder, monitor: [`Sub::observer`]): at least 5 s, so a
+    /// stalled observer loses nothing.
+    pub deep: usize,
 }
 
 /// Pose and twist measurements (200 Hz).
-pub const SENSOR: Topic = Topic { name: "sensor", history: 0, buffer: 64 };
+pub const SENSOR: Topic = Topic { name: "sensor", history: 0, buffer: 64, deep: 1000 };
 /// VESC telemetry (executor rate).
-pub const TELEMETRY: Topic = Topic { name: "telemetry", history: 0, buffer: 16 };
+pub const TELEMETRY: Topic = Topic { name: "telemetry", history: 0, buffer: 16, deep: 100 };
 /// State estimates: the state ring buffer, 5 s at 200 Hz kept for late joiners.
-pub const STATE: Topic = Topic { name: "state", history: 1000, buffer: 1000 };
+pub const STATE: Topic = Topic { name: "state", history: 1000, buffer: 1000, deep: 1000 };
 /// Optimizer plans.
-pub const PLAN: Topic = Topic { name: "plan", history: 1, buffer: 8 };
+pub const PLAN: Topic = Topic { name: "plan", history: 1, buffer: 8, deep: 100 };
 /// Control queue with absolute slot times (updater or teleop → executor).
-pub const QUEUE: Topic = Topic { name: "queue", history: 1, buffer: 8 };
+pub const QUEUE: Topic = Topic { name: "queue", history: 1, buffer: 8, deep: 100 };
 /// What the executor sent, after limits.
-pub const ACTUATION: Topic = Topic { name: "actuation", history: 0, buffer: 64 };
+pub const ACTUATION: Topic = Topic { name: "actuation", history: 0, buffer: 64, deep: 100 };
 /// Simulator ground truth, for evaluation only.
-pub const TRUTH: Topic = Topic { name: "truth", history: 0, buffer: 256 };
+pub const TRUTH: Topic = Topic { name: "truth", history: 0, buffer: 256, deep: 500 };
+
+impl Topic {
+    /// The largest buffer any subscriber may ask for (the service's setting).
+    pub fn max_buffer(&self) -> usize {
+        self.buffer.max(self.deep).max(self.history).max(1)
+    }
+}
 
 /// Every topic, in pipeline order (for the monitor and recorder).
 pub const ALL_TOPICS: [Topic; 7] = [SENSOR, TELEMETRY, STATE, PLAN, QUEUE, ACTUATION, TRUTH];
@@ -115,7 +125,7 @@ pub fn open<T: TopicType>(
     node.service_builder(&service_name)
         .publish_subscribe::<T>()
         .history_size(topic.history)
-        .subscriber_max_buffer_size(topic.buffer.max(topic.history).max(1))
+        .subscriber_max_buffer_size(topic.max_buffer())
         .max_publishers(MAX_PUBLISHERS)
         .max_subscribers(MAX_SUBSCRIBERS)
         .max_nodes(MAX_NODES)
@@ -174,13 +184,25 @@ pub struct Sub<T: TopicType> {
 }
 
 impl<T: TopicType> Sub<T> {
+    /// A process's subscriber: holds `topic.buffer` samples.
     pub fn new(node: &Node, prefix: &str, topic: &Topic) -> Result<Self, IpcError> {
+        Self::with_buffer(node, prefix, topic, topic.buffer.max(topic.history).max(1))
+    }
+
+    /// An observer's subscriber (recorder, monitor): holds `topic.deep` samples, so a stall of a few
+    /// seconds loses nothing.
+    pub fn observer(node: &Node, prefix: &str, topic: &Topic) -> Result<Self, IpcError> {
+        Self::with_buffer(node, prefix, topic, topic.max_buffer())
+    }
+
+    fn with_buffer(node: &Node, prefix: &str, topic: &Topic, buffer: usize) -> Result<Self, IpcError> {
         let factory = open::<T>(node, prefix, topic)?;
         let service = service_name(prefix, topic);
-        let subscriber =
-            factory.subscriber_builder().buffer_size(topic.buffer.max(topic.history).max(1)).create().map_err(|e| {
-                IpcError::Port { service: service.clone(), what: "subscriber", reason: format!("{e:?}") }
-            })?;
+        let subscriber = factory.subscriber_builder().buffer_size(buffer).create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            what: "subscriber",
+            reason: format!("{e:?}"),
+        })?;
         Ok(Self { service, subscriber, _factory: factory })
     }
 

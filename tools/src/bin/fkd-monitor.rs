@@ -123,13 +123,13 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let p = prefix.as_str();
     let node = ipc::node("fkd-monitor", p)?;
     let subs = Subs {
-        sensor: Sub::new(&node, p, &ipc::SENSOR)?,
-        telemetry: Sub::new(&node, p, &ipc::TELEMETRY)?,
-        state: Sub::new(&node, p, &ipc::STATE)?,
-        plan: Sub::new(&node, p, &ipc::PLAN)?,
-        queue: Sub::new(&node, p, &ipc::QUEUE)?,
-        actuation: Sub::new(&node, p, &ipc::ACTUATION)?,
-        truth: Sub::new(&node, p, &ipc::TRUTH)?,
+        sensor: Sub::observer(&node, p, &ipc::SENSOR)?,
+        telemetry: Sub::observer(&node, p, &ipc::TELEMETRY)?,
+        state: Sub::observer(&node, p, &ipc::STATE)?,
+        plan: Sub::observer(&node, p, &ipc::PLAN)?,
+        queue: Sub::observer(&node, p, &ipc::QUEUE)?,
+        actuation: Sub::observer(&node, p, &ipc::ACTUATION)?,
+        truth: Sub::observer(&node, p, &ipc::TRUTH)?,
     };
     // The state service replays its history to a new subscriber: skip it, it is not live traffic.
     while subs.state.recv()?.is_some() {}

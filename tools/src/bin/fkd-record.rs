@@ -67,7 +67,7 @@ struct Tap<T: TopicType> {
 
 impl<T: TopicType + bincode::Encode> Tap<T> {
     fn new(node: &ipc::Node, prefix: &str, topic: &ipc::Topic, stream: Stream) -> Result<Self, ipc::IpcError> {
-        Ok(Self { stream, sub: Sub::new(node, prefix, topic)?, count: SeqCount::default() })
+        Ok(Self { stream, sub: Sub::observer(node, prefix, topic)?, count: SeqCount::default() })
     }
     /// Writes everything pending; returns how many.
     fn drain(&mut self, w: &mut Writer, seq: impl Fn(&T) -> u64) -> Result<usize, Box<dyn std::error::Error>> {
