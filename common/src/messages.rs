@@ -136,7 +136,7 @@ pub mod plan_status {
 
 /// The optimizer's output: controls from the origin state xi, the states the model predicts for them, and
 /// the solve statistics.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Encode, Decode)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("fkd::ControlPlan")]
 #[repr(C)]
 pub struct ControlPlan {
@@ -185,7 +185,7 @@ impl Default for ControlPlan {
 
 /// The updater's output, the executor's input: controls with absolute slot times. Slot `i` covers
 /// `[t_start_ns + i*dt_ns, t_start_ns + (i+1)*dt_ns)`. A new queue replaces the previous one whole.
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, Encode, Decode)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("fkd::ControlQueue")]
 #[repr(C)]
 pub struct ControlQueue {
@@ -302,6 +302,75 @@ pub struct GroundTruth {
     pub _pad: u32,
 }
 
+// Recording encodings of the two large messages: only the `len` used slots are written (the rest of the
+// fixed arrays is zero), so a recording holds what was sent, not 100 slots of padding.
+
+fn used(len: u32) -> usize {
+    (len as usize).min(MAX_STEPS)
+}
+
+fn too_long(len: u32) -> bincode::error::DecodeError {
+    bincode::error::DecodeError::OtherString(format!("len {len} is more than the {MAX_STEPS} steps a message holds"))
+}
+
+impl Encode for ControlPlan {
+    fn encode<E: bincode::enc::Encoder>(&self, e: &mut E) -> Result<(), bincode::error::EncodeError> {
+        (self.seq, self.t_pub_ns, self.src_seq, self.src_t_ns, self.t_origin_ns, self.dt_ns).encode(e)?;
+        let n = used(self.len);
+        (n as u32, self.status, self.iterations, self.cost, self.solve_ns).encode(e)?;
+        for i in 0..n {
+            self.controls[i].encode(e)?;
+            self.predicted[i].encode(e)?;
+        }
+        Ok(())
+    }
+}
+
+impl<Ctx> Decode<Ctx> for ControlPlan {
+    fn decode<D: bincode::de::Decoder<Context = Ctx>>(d: &mut D) -> Result<Self, bincode::error::DecodeError> {
+        let mut p = ControlPlan::default();
+        (p.seq, p.t_pub_ns, p.src_seq, p.src_t_ns, p.t_origin_ns, p.dt_ns) = Decode::decode(d)?;
+        (p.len, p.status, p.iterations, p.cost, p.solve_ns) = Decode::decode(d)?;
+        if p.len as usize > MAX_STEPS {
+            return Err(too_long(p.len));
+        }
+        for i in 0..p.len as usize {
+            p.controls[i] = Decode::decode(d)?;
+            p.predicted[i] = Decode::decode(d)?;
+        }
+        Ok(p)
+    }
+}
+bincode::impl_borrow_decode!(ControlPlan);
+
+impl Encode for ControlQueue {
+    fn encode<E: bincode::enc::Encoder>(&self, e: &mut E) -> Result<(), bincode::error::EncodeError> {
+        (self.seq, self.t_pub_ns, self.src_seq, self.src_t_ns, self.t_start_ns, self.dt_ns).encode(e)?;
+        let n = used(self.len);
+        (n as u32).encode(e)?;
+        for c in &self.controls[..n] {
+            c.encode(e)?;
+        }
+        Ok(())
+    }
+}
+
+impl<Ctx> Decode<Ctx> for ControlQueue {
+    fn decode<D: bincode::de::Decoder<Context = Ctx>>(d: &mut D) -> Result<Self, bincode::error::DecodeError> {
+        let mut q = ControlQueue::default();
+        (q.seq, q.t_pub_ns, q.src_seq, q.src_t_ns, q.t_start_ns, q.dt_ns) = Decode::decode(d)?;
+        q.len = Decode::decode(d)?;
+        if q.len as usize > MAX_STEPS {
+            return Err(too_long(q.len));
+        }
+        for i in 0..q.len as usize {
+            q.controls[i] = Decode::decode(d)?;
+        }
+        Ok(q)
+    }
+}
+bincode::impl_borrow_decode!(ControlQueue);
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -355,6 +424,33 @@ mod tests {
         unique.sort();
         unique.dedup();
         assert_eq!(unique.len(), names.len());
+    }
+
+    #[test]
+    fn recordings_hold_only_the_used_slots() {
+        let cfg = bincode::config::standard();
+        let mut q = ControlQueue { seq: 3, t_start_ns: 7, dt_ns: 50, len: 6, ..Default::default() };
+        q.controls[..6].fill(Control { v: 1.5, omega: -0.25 });
+        let bytes = bincode::encode_to_vec(q, cfg).unwrap();
+        assert!(bytes.len() < 6 * 16 + 40, "{} bytes", bytes.len());
+        let (back, _): (ControlQueue, usize) = bincode::decode_from_slice(&bytes, cfg).unwrap();
+        assert_eq!(back, q);
+        let mut p = ControlPlan { seq: 1, len: 20, cost: 0.5, iterations: 4, ..Default::default() };
+        p.controls[19] = Control { v: 2.0, omega: 0.1 };
+        p.predicted[19] = State { x: 1.0, ..Default::default() };
+        let bytes = bincode::encode_to_vec(p, cfg).unwrap();
+        let (back, _): (ControlPlan, usize) = bincode::decode_from_slice(&bytes, cfg).unwrap();
+        assert_eq!(back, p);
+        // A corrupt length is an error, never a read past the arrays.
+        let mut bad = ControlQueue { len: 1000, ..Default::default() };
+        let bytes = bincode::encode_to_vec(bad, cfg).unwrap();
+        let (back, _): (ControlQueue, usize) = bincode::decode_from_slice(&bytes, cfg).unwrap();
+        assert_eq!(back.len as usize, MAX_STEPS, "encoding clamps the length");
+        bad.len = 3;
+        let mut bytes = bincode::encode_to_vec(bad, cfg).unwrap();
+        let at = bytes.len() - 3 * 16 - 1; // the len byte (varint 3)
+        bytes[at] = 200; // len 200 > MAX_STEPS
+        assert!(bincode::decode_from_slice::<ControlQueue, _>(&bytes, cfg).is_err());
     }
 
     #[test]
