@@ -38,3 +38,11 @@ pub fn shutdown_flag() -> std::io::Result<Arc<AtomicBool>> {
     }
     Ok(stop)
 }
+
+/// The end of every binary's `main`: an error is printed as `PROGRAM: error: ...` and the process exits 1.
+pub fn exit_on_error(program: &str, result: Result<(), Box<dyn std::error::Error>>) {
+    if let Err(e) = result {
+        eprintln!("{program}: error: {e}");
+        std::process::exit(1);
+    }
+}

@@ -288,6 +288,13 @@ impl Packet {
         encode_frame(&payload[..n], out)
     }
 
+    /// The whole frame as bytes (allocates: for tools and tests, not control loops).
+    pub fn to_frame(&self) -> Vec<u8> {
+        let mut out = [0u8; MAX_FRAME];
+        let n = self.encode_frame(&mut out).unwrap_or(0);
+        out[..n].to_vec()
+    }
+
     /// Parses a payload (command id first).
     pub fn decode(p: &[u8]) -> Result<Packet, VescError> {
         let Some(&cmd) = p.first() else {
@@ -511,9 +518,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn frame(p: Packet) -> Vec<u8> {
-        let mut out = [0u8; MAX_FRAME];
-        let n = p.encode_frame(&mut out).unwrap();
-        out[..n].to_vec()
+        p.to_frame()
     }
 
     fn decode_all(bytes: &[u8]) -> Vec<Packet> {

@@ -3,7 +3,7 @@
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{Clock, MonotonicClock};
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{SensorSample, StateEstimate};
@@ -26,10 +26,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("fkd-estimator: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-estimator", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {

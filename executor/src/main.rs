@@ -4,7 +4,7 @@
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, Clock, Deadlines, MonotonicClock};
 use fkd_common::config::Calibration;
 use fkd_common::ipc::{self, Pub, Sub};
@@ -38,13 +38,7 @@ fn log(msg: &str) {
 }
 
 fn main() {
-    match run(Args::parse()) {
-        Ok(()) => {}
-        Err(e) => {
-            eprintln!("fkd-executor: error: {e}");
-            std::process::exit(1);
-        }
-    }
+    exit_on_error("fkd-executor", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {

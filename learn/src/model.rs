@@ -53,7 +53,7 @@ pub fn check_rollout_shapes(
     n: usize,
     out: &[State],
 ) -> Result<usize, ModelError> {
-    if n == 0 || controls.is_empty() || controls.len() % n != 0 {
+    if n == 0 || controls.is_empty() || !controls.len().is_multiple_of(n) {
         return Err(ModelError::Shape {
             what: "controls",
             got: controls.len(),

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, Clock, MonotonicClock, NS_PER_S};
 use fkd_common::ipc::{self, Pub};
 use fkd_common::{GroundTruth, SensorSample};
@@ -44,10 +44,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("fkd-sim: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-sim", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {

@@ -115,9 +115,7 @@ mod tests {
     use crate::SimParams;
 
     fn frame(p: Packet) -> Vec<u8> {
-        let mut out = [0u8; MAX_FRAME];
-        let n = p.encode_frame(&mut out).unwrap();
-        out[..n].to_vec()
+        p.to_frame()
     }
 
     #[test]

@@ -5,7 +5,7 @@
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, Deadlines, MonotonicClock};
 use fkd_common::ipc::{self, Pub};
 use fkd_common::{Control, ControlQueue, MAX_STEPS};
@@ -38,10 +38,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("fkd-const-control: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-const-control", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {

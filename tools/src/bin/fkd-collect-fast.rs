@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 use clap::Parser;
-use fkd_common::cli::SystemArgs;
+use fkd_common::cli::{exit_on_error, SystemArgs};
 use fkd_common::clock::MonotonicClock;
 use fkd_common::record::{Header, Writer};
 use fkd_tools::lockstep::Lockstep;
@@ -35,10 +35,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("fkd-collect-fast: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-collect-fast", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {

@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
 use clap::{Parser, Subcommand};
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, s_to_ns, Clock, MonotonicClock};
 use fkd_common::ipc::{self, Sub, TopicType};
 use fkd_common::record::{Header, Reader, SeqCount, Stream, Writer};
@@ -53,10 +53,7 @@ fn main() {
         Cmd::Export { file, out } => export(file, out),
         Cmd::Info { file } => info(file),
     };
-    if let Err(e) = r {
-        eprintln!("fkd-record: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-record", r);
 }
 
 struct Tap<T: TopicType> {

@@ -6,7 +6,7 @@ use std::os::unix::fs::OpenOptionsExt;
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, Deadlines, MonotonicClock};
 use fkd_common::config::Calibration;
 use fkd_common::estimate_flags::VALID;
@@ -43,10 +43,7 @@ struct Args {
 }
 
 fn main() {
-    if let Err(e) = run(Args::parse()) {
-        eprintln!("fkd-teleop: error: {e}");
-        std::process::exit(1);
-    }
+    exit_on_error("fkd-teleop", run(Args::parse()));
 }
 
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
