@@ -4,6 +4,7 @@
 pub mod cli;
 pub mod clock;
 pub mod config;
+pub mod geometry;
 pub mod ipc;
 pub mod messages;
 pub mod record;
