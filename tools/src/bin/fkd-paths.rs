@@ -32,8 +32,11 @@ enum Cmd {
     },
 }
 
-/// The shipped paths: (file, description, points).
-pub fn shipped() -> Vec<(&'static str, String, Vec<(f64, f64)>)> {
+/// A shipped path: file name, description (written as a comment), points.
+type Shipped = (&'static str, String, Vec<(f64, f64)>);
+
+/// The shipped paths.
+fn shipped() -> Vec<Shipped> {
     vec![
         (
             "rounded_rectangle.csv",
