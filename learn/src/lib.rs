@@ -5,3 +5,4 @@ pub mod features;
 pub mod frame;
 pub mod mlp;
 pub mod model;
+pub mod onnx_export;

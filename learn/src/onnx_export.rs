@@ -1,0 +1,453 @@
+//! Writes an [`MlpWeights`] as an ONNX model, from Rust, without protoc: the few ONNX messages the model needs
+//! are declared by hand below with the field numbers of `onnx.proto` (ONNX 1.x; the file ships in the PyPI
+//! `onnx` package) and encoded with `prost`.
+//!
+//! The graph (opset 17, IR version 8; every tensor f32):
+//!
+//! ```text
+//! input [batch, in] -> Sub(in_mean) -> Div(in_std)
+//!     -> (Gemm(W_i, b_i, transB = 1) -> Relu) for every layer but the last
+//!     -> Gemm(W_last, b_last, transB = 1) -> Mul(out_std) -> Add(out_mean) -> output [batch, out]
+//! ```
+//!
+//! `batch` is a symbolic dimension (`dim_param`), so one call can evaluate many rows. The weights are
+//! initializers with raw little-endian data. Metadata goes to `ModelProto.metadata_props`; see
+//! [`crate::onnx_model`] for the keys an FKD / IKD model must carry ([`crate::onnx_model::fkd_metadata`]).
+
+use std::path::Path;
+
+use prost::Message;
+
+use crate::mlp::MlpWeights;
+
+/// The ONNX IR version written (ONNX 1.10+; ONNX Runtime reads it).
+pub const IR_VERSION: i64 = 8;
+/// The default-domain operator set written.
+pub const OPSET: i64 = 17;
+/// The graph's input and output names.
+pub const INPUT_NAME: &str = "input";
+pub const OUTPUT_NAME: &str = "output";
+/// The symbolic batch dimension.
+pub const BATCH_DIM: &str = "batch";
+
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    #[error("cannot export the MLP: {0}")]
+    Weights(String),
+    #[error("cannot export the MLP: metadata key `{0}` is given twice")]
+    DuplicateMetadata(String),
+    #[error("cannot write the ONNX model to {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+}
+
+/// The messages of `onnx.proto` that an MLP needs, with its field numbers. Fields that are absent here are
+/// never written (and skipped when decoding).
+pub mod proto {
+    /// `TensorProto.DataType.FLOAT`.
+    pub const FLOAT: i32 = 1;
+    /// `AttributeProto.AttributeType.INT`.
+    pub const ATTR_INT: i32 = 2;
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct ModelProto {
+        #[prost(int64, tag = "1")]
+        pub ir_version: i64,
+        #[prost(string, tag = "2")]
+        pub producer_name: String,
+        #[prost(string, tag = "3")]
+        pub producer_version: String,
+        #[prost(string, tag = "4")]
+        pub domain: String,
+        #[prost(int64, tag = "5")]
+        pub model_version: i64,
+        #[prost(string, tag = "6")]
+        pub doc_string: String,
+        #[prost(message, optional, tag = "7")]
+        pub graph: Option<GraphProto>,
+        #[prost(message, repeated, tag = "8")]
+        pub opset_import: Vec<OperatorSetIdProto>,
+        #[prost(message, repeated, tag = "14")]
+        pub metadata_props: Vec<StringStringEntryProto>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct OperatorSetIdProto {
+        #[prost(string, tag = "1")]
+        pub domain: String,
+        #[prost(int64, tag = "2")]
+        pub version: i64,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct StringStringEntryProto {
+        #[prost(string, tag = "1")]
+        pub key: String,
+        #[prost(string, tag = "2")]
+        pub value: String,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct GraphProto {
+        #[prost(message, repeated, tag = "1")]
+        pub node: Vec<NodeProto>,
+        #[prost(string, tag = "2")]
+        pub name: String,
+        #[prost(message, repeated, tag = "5")]
+        pub initializer: Vec<TensorProto>,
+        #[prost(string, tag = "10")]
+        pub doc_string: String,
+        #[prost(message, repeated, tag = "11")]
+        pub input: Vec<ValueInfoProto>,
+        #[prost(message, repeated, tag = "12")]
+        pub output: Vec<ValueInfoProto>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct NodeProto {
+        #[prost(string, repeated, tag = "1")]
+        pub input: Vec<String>,
+        #[prost(string, repeated, tag = "2")]
+        pub output: Vec<String>,
+        #[prost(string, tag = "3")]
+        pub name: String,
+        #[prost(string, tag = "4")]
+        pub op_type: String,
+        #[prost(message, repeated, tag = "5")]
+        pub attribute: Vec<AttributeProto>,
+        #[prost(string, tag = "7")]
+        pub domain: String,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct AttributeProto {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(float, optional, tag = "2")]
+        pub f: Option<f32>,
+        #[prost(int64, optional, tag = "3")]
+        pub i: Option<i64>,
+        /// `AttributeType` (INT = 2, FLOAT = 1, ...).
+        #[prost(int32, tag = "20")]
+        pub r#type: i32,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorProto {
+        #[prost(int64, repeated, tag = "1")]
+        pub dims: Vec<i64>,
+        #[prost(int32, tag = "2")]
+        pub data_type: i32,
+        #[prost(string, tag = "8")]
+        pub name: String,
+        /// Little-endian values, row-major.
+        #[prost(bytes = "vec", tag = "9")]
+        pub raw_data: Vec<u8>,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct ValueInfoProto {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(message, optional, tag = "2")]
+        pub r#type: Option<TypeProto>,
+        #[prost(string, tag = "3")]
+        pub doc_string: String,
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TypeProto {
+        #[prost(oneof = "type_proto::Value", tags = "1")]
+        pub value: Option<type_proto::Value>,
+    }
+
+    pub mod type_proto {
+        #[derive(Clone, PartialEq, prost::Oneof)]
+        pub enum Value {
+            #[prost(message, tag = "1")]
+            TensorType(Tensor),
+        }
+
+        #[derive(Clone, PartialEq, prost::Message)]
+        pub struct Tensor {
+            #[prost(int32, tag = "1")]
+            pub elem_type: i32,
+            #[prost(message, optional, tag = "2")]
+            pub shape: Option<super::TensorShapeProto>,
+        }
+    }
+
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorShapeProto {
+        #[prost(message, repeated, tag = "1")]
+        pub dim: Vec<tensor_shape_proto::Dimension>,
+    }
+
+    pub mod tensor_shape_proto {
+        #[derive(Clone, PartialEq, prost::Message)]
+        pub struct Dimension {
+            #[prost(oneof = "dimension::Value", tags = "1, 2")]
+            pub value: Option<dimension::Value>,
+        }
+
+        pub mod dimension {
+            #[derive(Clone, PartialEq, prost::Oneof)]
+            pub enum Value {
+                #[prost(int64, tag = "1")]
+                DimValue(i64),
+                #[prost(string, tag = "2")]
+                DimParam(String),
+            }
+        }
+    }
+}
+
+use proto::tensor_shape_proto::{dimension, Dimension};
+use proto::*;
+
+fn tensor(name: &str, dims: &[usize], values: &[f32]) -> TensorProto {
+    debug_assert_eq!(dims.iter().product::<usize>(), values.len());
+    TensorProto {
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: FLOAT,
+        name: name.into(),
+        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+fn batch_input(name: &str, width: usize) -> ValueInfoProto {
+    let dims = vec![
+        Dimension { value: Some(dimension::Value::DimParam(BATCH_DIM.into())) },
+        Dimension { value: Some(dimension::Value::DimValue(width as i64)) },
+    ];
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: FLOAT,
+                shape: Some(TensorShapeProto { dim: dims }),
+            })),
+        }),
+        doc_string: String::new(),
+    }
+}
+
+fn node(op: &str, name: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+    NodeProto {
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        name: name.into(),
+        op_type: op.into(),
+        attribute: attrs,
+        domain: String::new(),
+    }
+}
+
+fn int_attr(name: &str, v: i64) -> AttributeProto {
+    AttributeProto { name: name.into(), i: Some(v), r#type: ATTR_INT, ..Default::default() }
+}
+
+/// Checks what [`MlpWeights::validate`] checks, and that every number is finite; names the first problem.
+pub fn check_weights(w: &MlpWeights) -> Result<(), ExportError> {
+    w.validate().map_err(ExportError::Weights)?;
+    let mut named: Vec<(String, &[f32])> = Vec::new();
+    for (i, l) in w.layers.iter().enumerate() {
+        named.push((format!("layer {i} weight"), &l.weight));
+        named.push((format!("layer {i} bias"), &l.bias));
+    }
+    for (n, v) in [("in_mean", &w.in_mean), ("in_std", &w.in_std), ("out_mean", &w.out_mean), ("out_std", &w.out_std)] {
+        named.push((n.to_string(), v));
+    }
+    for (name, v) in named {
+        if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+            return Err(ExportError::Weights(format!("{name}[{k}] is {} (not finite)", v[k])));
+        }
+    }
+    Ok(())
+}
+
+/// The ONNX model of `w` with `metadata` as its `metadata_props`, as a [`ModelProto`].
+pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<ModelProto, ExportError> {
+    check_weights(w)?;
+    for (i, (k, _)) in metadata.iter().enumerate() {
+        if metadata[..i].iter().any(|(k2, _)| k2 == k) {
+            return Err(ExportError::DuplicateMetadata(k.clone()));
+        }
+    }
+    let (ni, no) = (w.inputs(), w.outputs());
+    let mut init = vec![
+        tensor("in_mean", &[ni], &w.in_mean),
+        tensor("in_std", &[ni], &w.in_std),
+        tensor("out_std", &[no], &w.out_std),
+        tensor("out_mean", &[no], &w.out_mean),
+    ];
+    let mut nodes = vec![
+        node("Sub", "normalize_sub", &[INPUT_NAME, "in_mean"], "x_centered", vec![]),
+        node("Div", "normalize_div", &["x_centered", "in_std"], "x_normalized", vec![]),
+    ];
+    let mut h = "x_normalized".to_string();
+    let last = w.layers.len() - 1;
+    for (i, l) in w.layers.iter().enumerate() {
+        let (wn, bn) = (format!("layer{i}.weight"), format!("layer{i}.bias"));
+        init.push(tensor(&wn, &[l.outputs, l.inputs], &l.weight));
+        init.push(tensor(&bn, &[l.outputs], &l.bias));
+        let y = if i == last { "y_normalized".to_string() } else { format!("layer{i}.linear") };
+        nodes.push(node("Gemm", &format!("layer{i}.gemm"), &[&h, &wn, &bn], &y, vec![int_attr("transB", 1)]));
+        h = if i == last {
+            y
+        } else {
+            let a = format!("layer{i}.relu");
+            nodes.push(node("Relu", &a, &[&y], &a, vec![]));
+            a
+        };
+    }
+    nodes.push(node("Mul", "denormalize_mul", &[&h, "out_std"], "y_scaled", vec![]));
+    nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], OUTPUT_NAME, vec![]));
+
+    let sizes: Vec<String> =
+        std::iter::once(ni).chain(w.layers.iter().map(|l| l.outputs)).map(|n| n.to_string()).collect();
+    Ok(ModelProto {
+        ir_version: IR_VERSION,
+        producer_name: "fkd-learn".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        domain: String::new(),
+        model_version: 1,
+        doc_string: format!("MLP {} (ReLU), normalization inside the graph", sizes.join(" -> ")),
+        graph: Some(GraphProto {
+            node: nodes,
+            name: "mlp".into(),
+            initializer: init,
+            doc_string: String::new(),
+            input: vec![batch_input(INPUT_NAME, ni)],
+            output: vec![batch_input(OUTPUT_NAME, no)],
+        }),
+        opset_import: vec![OperatorSetIdProto { domain: String::new(), version: OPSET }],
+        metadata_props: metadata
+            .iter()
+            .map(|(k, v)| StringStringEntryProto { key: k.clone(), value: v.clone() })
+            .collect(),
+    })
+}
+
+/// The ONNX model of `w` as bytes (the content of a `.onnx` file).
+pub fn export_onnx(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Vec<u8>, ExportError> {
+    Ok(model_proto(w, metadata)?.encode_to_vec())
+}
+
+/// [`export_onnx`] to a file (written to `<path>.tmp` first, then renamed: a reader never sees half a model).
+pub fn write_onnx(path: impl AsRef<Path>, w: &MlpWeights, metadata: &[(String, String)]) -> Result<(), ExportError> {
+    let path = path.as_ref();
+    let bytes = export_onnx(w, metadata)?;
+    let io = |source| ExportError::Io { path: path.display().to_string(), source };
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    std::fs::write(&tmp, &bytes).map_err(io)?;
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:
+/// for tests and benchmarks of the export and the runtime.
+pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
+    use rand::{Rng, SeedableRng};
+    assert!(sizes.len() >= 2, "random_mlp: at least an input and an output size");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let layers = sizes
+        .windows(2)
+        .map(|io| {
+            let (inputs, outputs) = (io[0], io[1]);
+            let a = (6.0 / inputs as f32).sqrt();
+            crate::mlp::Dense {
+                inputs,
+                outputs,
+                weight: (0..inputs * outputs).map(|_| rng.random_range(-a..a)).collect(),
+                bias: (0..outputs).map(|_| rng.random_range(-0.1..0.1)).collect(),
+            }
+        })
+        .collect();
+    let (ni, no) = (sizes[0], sizes[sizes.len() - 1]);
+    let mut vals = |n: usize, lo: f32, hi: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(lo..hi)).collect() };
+    MlpWeights {
+        layers,
+        in_mean: vals(ni, -1.0, 1.0),
+        in_std: vals(ni, 0.5, 2.0),
+        out_mean: vals(no, -0.5, 0.5),
+        out_std: vals(no, 0.1, 1.0),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mlp::Dense;
+
+    fn tiny() -> MlpWeights {
+        MlpWeights {
+            layers: vec![
+                Dense { inputs: 2, outputs: 3, weight: vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0], bias: vec![0.1, 0.2, 0.3] },
+                Dense { inputs: 3, outputs: 1, weight: vec![1.0, -1.0, 0.5], bias: vec![0.0] },
+            ],
+            in_mean: vec![0.0, 1.0],
+            in_std: vec![1.0, 2.0],
+            out_mean: vec![5.0],
+            out_std: vec![3.0],
+        }
+    }
+
+    #[test]
+    fn the_graph_is_sub_div_gemm_relu_gemm_mul_add() {
+        let m = model_proto(&tiny(), &[("tau_s".into(), "0.05".into())]).unwrap();
+        assert_eq!((m.ir_version, m.opset_import[0].version), (8, 17));
+        let g = m.graph.as_ref().unwrap();
+        let ops: Vec<&str> = g.node.iter().map(|n| n.op_type.as_str()).collect();
+        assert_eq!(ops, ["Sub", "Div", "Gemm", "Relu", "Gemm", "Mul", "Add"]);
+        assert_eq!(g.node[0].input[0], "input");
+        assert_eq!(g.node.last().unwrap().output[0], "output");
+        for n in g.node.iter().filter(|n| n.op_type == "Gemm") {
+            assert_eq!(n.attribute, vec![int_attr("transB", 1)]);
+        }
+        let w0 = g.initializer.iter().find(|t| t.name == "layer0.weight").unwrap();
+        assert_eq!(w0.dims, [3, 2]);
+        assert_eq!(&w0.raw_data[4..8], &2.0f32.to_le_bytes());
+        let dims = match &g.input[0].r#type.as_ref().unwrap().value {
+            Some(type_proto::Value::TensorType(t)) => t.shape.clone().unwrap().dim,
+            None => panic!(),
+        };
+        assert_eq!(dims[0].value, Some(dimension::Value::DimParam("batch".into())));
+        assert_eq!(dims[1].value, Some(dimension::Value::DimValue(2)));
+        assert_eq!(m.metadata_props[0].key, "tau_s");
+    }
+
+    #[test]
+    fn bytes_decode_back_to_the_same_model() {
+        let md = [("a".to_string(), "1".to_string())];
+        let bytes = export_onnx(&tiny(), &md).unwrap();
+        assert_eq!(ModelProto::decode(bytes.as_slice()).unwrap(), model_proto(&tiny(), &md).unwrap());
+        // ModelProto field 1 (ir_version, varint) comes first: 0x08 0x08.
+        assert_eq!(&bytes[..2], &[0x08, 0x08]);
+    }
+
+    #[test]
+    fn bad_weights_and_metadata_are_named() {
+        let mut w = tiny();
+        w.layers[1].inputs = 4;
+        let e = export_onnx(&w, &[]).unwrap_err().to_string();
+        assert!(e.contains("layer 1"), "{e}");
+        let mut w = tiny();
+        w.layers[0].bias[2] = f32::NAN;
+        let e = export_onnx(&w, &[]).unwrap_err().to_string();
+        assert!(e.contains("layer 0 bias[2] is NaN"), "{e}");
+        let mut w = tiny();
+        w.out_std[0] = 0.0;
+        let e = export_onnx(&w, &[]).unwrap_err().to_string();
+        assert!(e.contains("standard deviation"), "{e}");
+        let e = export_onnx(&tiny(), &[("k".into(), "1".into()), ("k".into(), "2".into())]).unwrap_err().to_string();
+        assert!(e.contains("`k` is given twice"), "{e}");
+        let e = export_onnx(&MlpWeights { layers: vec![], ..tiny() }, &[]).unwrap_err().to_string();
+        assert!(e.contains("no layers"), "{e}");
+    }
+
+    #[test]
+    fn write_onnx_names_the_path_it_cannot_write() {
+        let e = write_onnx("/nonexistent-dir/m.onnx", &tiny(), &[]).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent-dir/m.onnx"), "{e}");
+    }
+}
