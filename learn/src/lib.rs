@@ -6,3 +6,4 @@ pub mod frame;
 pub mod mlp;
 pub mod model;
 pub mod onnx_export;
+pub mod onnx_model;

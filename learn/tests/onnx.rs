@@ -1,0 +1,350 @@
+//! The ONNX export and the models over ONNX Runtime, end to end. These tests need the ONNX Runtime library
+//! that `scripts/setup` installs (or ORT_DYLIB_PATH): without it they fail and say what to run.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use fkd_common::{Control, State};
+use fkd_learn::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use fkd_learn::mlp::MlpWeights;
+use fkd_learn::model::{ForwardModel, ModelError, CHUNK, HISTORY};
+use fkd_learn::onnx_export::{self, proto, random_mlp, write_onnx};
+use fkd_learn::onnx_model::{
+    fkd_metadata, ikd_metadata, runtime, MlpFkd, OnnxFkd, OnnxIkd, FKD_LAYOUT, IKD_LAYOUT, TAU_S,
+};
+use rand::{Rng, SeedableRng};
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The check in front of every test that needs ONNX Runtime: fails, saying what to run, when it is missing.
+fn need_ort() {
+    if let Err(e) = runtime(None) {
+        panic!("\n\nthis test needs ONNX Runtime and cannot find it:\n  {e}\n  => run `scripts/setup` in {}\n", {
+            repo_root().display()
+        });
+    }
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fkd-onnx-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn close(got: f64, want: f64, tol: f64) -> bool {
+    (got - want).abs() <= tol * want.abs().max(1.0)
+}
+
+fn random_rows(rng: &mut impl Rng, rows: usize, width: usize) -> Vec<f32> {
+    (0..rows * width).map(|_| rng.random_range(-3.0..3.0)).collect()
+}
+
+fn random_history(rng: &mut impl Rng) -> [State; HISTORY] {
+    let (mut x, mut y, mut th) =
+        (rng.random_range(-5.0..5.0), rng.random_range(-5.0..5.0), rng.random_range(-3.0..3.0));
+    let v: f64 = rng.random_range(0.5..3.0);
+    let w: f64 = rng.random_range(-1.0..1.0);
+    std::array::from_fn(|_| {
+        x += v * 0.05 * f64::cos(th);
+        y += v * 0.05 * f64::sin(th);
+        th += w * 0.05;
+        State { x, y, theta: th, vx: v, vy: 0.1 * w, omega: w }
+    })
+}
+
+fn export(dir: &Path, name: &str, w: &MlpWeights, md: &[(String, String)]) -> PathBuf {
+    let p = dir.join(name);
+    write_onnx(&p, w, md).unwrap();
+    p
+}
+
+fn load_err(p: &Path) -> String {
+    match OnnxFkd::load(p) {
+        Ok(_) => panic!("{} loaded as FKD", p.display()),
+        Err(e @ ModelError::Load { .. }) => {
+            println!("{e}");
+            e.to_string()
+        }
+        Err(e) => panic!("not a Load error: {e}"),
+    }
+}
+
+#[test]
+fn ort_matches_the_reference_forward_pass_batches_1_and_41() {
+    need_ort();
+    let dir = temp_dir("forward");
+    let w = random_mlp(&[FKD_IN, 16, 16, FKD_OUT], 7);
+    let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata())).unwrap();
+    assert_eq!(m.tau_s(), TAU_S);
+    assert!(m.library().to_string_lossy().contains("libonnxruntime"), "{}", m.library().display());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+    let rows = random_rows(&mut rng, 100, FKD_IN);
+    for batch in [1, 41] {
+        let mut worst = 0f64;
+        for chunk in rows.chunks(batch * FKD_IN) {
+            let got = m.forward_rows(chunk).unwrap().to_vec();
+            assert_eq!(got.len(), chunk.len() / FKD_IN * FKD_OUT);
+            for (x, y) in chunk.chunks_exact(FKD_IN).zip(got.chunks_exact(FKD_OUT)) {
+                for (g, e) in y.iter().zip(w.forward(x)) {
+                    assert!(close(*g as f64, e as f64, 1e-4), "batch {batch}: ort {g}, reference {e}");
+                    worst = worst.max((g - e).abs() as f64);
+                }
+            }
+        }
+        println!("batch {batch}: max |ort - reference| = {worst:.2e}");
+    }
+    let e = m.forward_rows(&rows[..FKD_IN + 1]).unwrap_err().to_string();
+    assert!(e.contains("multiple of 80"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
+    let python = repo_root().join(".venv/bin/python3");
+    assert!(
+        python.is_file(),
+        "\n\nthis test needs {} with the `onnx` package:\n  => run `scripts/setup` in {}\n",
+        python.display(),
+        repo_root().display()
+    );
+    let dir = temp_dir("checker");
+    let w = random_mlp(&[FKD_IN, 16, 16, FKD_OUT], 8);
+    let model = export(&dir, "fkd.onnx", &w, &fkd_metadata());
+    let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+    let rows = random_rows(&mut rng, 41, FKD_IN);
+    let rows2: Vec<Vec<f32>> = rows.chunks(FKD_IN).map(<[f32]>::to_vec).collect();
+    let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
+    let io = dir.join("io.json");
+    std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
+    let out = Command::new(&python)
+        .arg(repo_root().join("learn/tests/onnx_check.py"))
+        .arg(&model)
+        .arg("--io")
+        .arg(&io)
+        .output()
+        .unwrap();
+    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    println!("{so}{se}");
+    assert!(out.status.success(), "onnx_check.py failed:\n{so}\n{se}");
+    assert!(so.contains("input: ['batch', 80]") && so.contains("output: ['batch', 60]"), "{so}");
+    assert!(so.contains(&format!("layout={FKD_LAYOUT}")) && so.contains("tau_s=0.05"), "{so}");
+    assert!(so.contains("ir_version=8 opset=[('', 17)]"), "{so}");
+    assert!(so.contains("41 rows match the reference"), "{so}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn load_errors_name_the_problem() {
+    need_ort();
+    let dir = temp_dir("errors");
+    let md = fkd_metadata();
+
+    let missing = dir.join("nothing-here.onnx");
+    let e = load_err(&missing);
+    assert!(e.contains("FKD model file not found") && e.contains("nothing-here.onnx"), "{e}");
+
+    let garbage = dir.join("garbage.onnx");
+    std::fs::write(&garbage, "this is not a model\n").unwrap();
+    let e = load_err(&garbage);
+    assert!(e.contains("not an ONNX file"), "{e}");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let noise: Vec<u8> = (0..4096).map(|_| rng.random()).collect();
+    std::fs::write(&garbage, noise).unwrap();
+    let e = load_err(&garbage);
+    assert!(e.contains("not an ONNX file"), "{e}");
+    std::fs::write(&garbage, b"").unwrap();
+    let e = load_err(&garbage);
+    assert!(e.contains("not an ONNX file"), "{e}");
+
+    let e = load_err(&export(&dir, "80-20.onnx", &random_mlp(&[FKD_IN, 20], 1), &md));
+    assert!(e.contains("wrong output shape: `output` is [batch, 20], the FKD contract is [batch, 60]"), "{e}");
+    let e = load_err(&export(&dir, "70-60.onnx", &random_mlp(&[70, 60], 1), &md));
+    assert!(e.contains("wrong input shape: `input` is [batch, 70], the FKD contract is [batch, 80]"), "{e}");
+
+    // A fixed batch dimension (PyTorch's default without dynamic_axes).
+    let mut p = onnx_export::model_proto(&random_mlp(&[FKD_IN, 8, FKD_OUT], 1), &md).unwrap();
+    for vi in p.graph.as_mut().unwrap().input.iter_mut() {
+        if let Some(proto::type_proto::Value::TensorType(t)) = vi.r#type.as_mut().unwrap().value.as_mut() {
+            t.shape.as_mut().unwrap().dim[0].value = Some(proto::tensor_shape_proto::dimension::Value::DimValue(1));
+        }
+    }
+    let fixed = dir.join("fixed.onnx");
+    std::fs::write(&fixed, prost::Message::encode_to_vec(&p)).unwrap();
+    let e = load_err(&fixed);
+    assert!(e.contains("`input` is [1, 80] with a fixed batch size") && e.contains("dynamic_axes"), "{e}");
+
+    let w = random_mlp(&[FKD_IN, 8, FKD_OUT], 2);
+    let without = |key: &str| -> Vec<(String, String)> { md.iter().filter(|(k, _)| k != key).cloned().collect() };
+    let e = load_err(&export(&dir, "no-md.onnx", &w, &[]));
+    assert!(e.contains("missing metadata: key `layout`"), "{e}");
+    let e = load_err(&export(&dir, "no-tau.onnx", &w, &without("tau_s")));
+    assert!(e.contains("missing metadata: key `tau_s`"), "{e}");
+    let mut md_tau = without("tau_s");
+    md_tau.push(("tau_s".into(), "0.1".into()));
+    let e = load_err(&export(&dir, "tau-0.1.onnx", &w, &md_tau));
+    assert!(e.contains("wrong metadata: `tau_s` is 0.1, expected 0.05"), "{e}");
+    md_tau.last_mut().unwrap().1 = "fast".into();
+    let e = load_err(&export(&dir, "tau-text.onnx", &w, &md_tau));
+    assert!(e.contains("`tau_s` is \"fast\", not a number"), "{e}");
+    md_tau.last_mut().unwrap().1 = "0.0500000000001".into();
+    OnnxFkd::load(export(&dir, "tau-close.onnx", &w, &md_tau)).expect("tau_s within 1e-9 is accepted");
+    let e = load_err(&export(&dir, "ikd-layout.onnx", &w, &ikd_metadata()));
+    assert!(e.contains(&format!("`layout` is \"{IKD_LAYOUT}\", expected \"{FKD_LAYOUT}\"")), "{e}");
+
+    // An FKD file is not an IKD.
+    let e = OnnxIkd::load(export(&dir, "fkd.onnx", &w, &md)).err().unwrap().to_string();
+    assert!(e.contains("wrong input shape: `input` is [batch, 80], the IKD contract is [batch, 120]"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// The chunked recurrence written out by hand with the reference forward pass.
+fn rollout_by_hand(w: &MlpWeights, history: &[State; HISTORY], controls: &[Control]) -> Vec<State> {
+    let n = controls.len();
+    let mut hist = *history;
+    let mut out = Vec::new();
+    for k in 0..n.div_ceil(CHUNK) {
+        let chunk: Vec<Control> = (0..CHUNK).map(|i| controls[(k * CHUNK + i).min(n - 1)]).collect();
+        let mut row = [0f32; FKD_IN];
+        let origin = features::fkd_input(&hist, &chunk, &mut row);
+        let mut states = [State::default(); CHUNK];
+        features::fkd_output(&origin, &w.forward(&row), &mut states);
+        out.extend(states.iter().take(n - k * CHUNK));
+        hist = states;
+    }
+    out
+}
+
+fn assert_states_close(got: &[State], want: &[State], what: &str) {
+    assert_eq!(got.len(), want.len());
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        for (a, b) in g.to_array().iter().zip(w.to_array()) {
+            assert!(close(*a, b, 1e-4), "{what}: state {i}: {g:?} vs {w:?}");
+        }
+    }
+}
+
+#[test]
+fn rollout_of_25_steps_batch_3_matches_the_chunks_by_hand() {
+    need_ort();
+    let dir = temp_dir("rollout");
+    let w = random_mlp(&[FKD_IN, 32, 32, FKD_OUT], 11);
+    let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata())).unwrap();
+    let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    for (n, batch) in [(25, 3), (10, 2), (1, 1), (20, 41)] {
+        let histories: Vec<[State; HISTORY]> = (0..batch).map(|_| random_history(&mut rng)).collect();
+        let controls: Vec<Control> = (0..batch * n)
+            .map(|_| Control { v: rng.random_range(0.0..4.0), omega: rng.random_range(-2.0..2.0) })
+            .collect();
+        let mut out = vec![State::default(); batch * n];
+        m.rollout(&histories, &controls, n, &mut out).unwrap();
+        let mut ref_out = out.clone();
+        reference.rollout(&histories, &controls, n, &mut ref_out).unwrap();
+        for b in 0..batch {
+            let want = rollout_by_hand(&w, &histories[b], &controls[b * n..(b + 1) * n]);
+            let what = format!("n {n}, candidate {b} of {batch}");
+            assert_states_close(&out[b * n..(b + 1) * n], &want, &what);
+            assert_states_close(&ref_out[b * n..(b + 1) * n], &want, &format!("{what} (MlpFkd)"));
+        }
+        // One history for every candidate.
+        m.rollout(&histories[..1], &controls, n, &mut out).unwrap();
+        for b in 0..batch {
+            let want = rollout_by_hand(&w, &histories[0], &controls[b * n..(b + 1) * n]);
+            assert_states_close(&out[b * n..(b + 1) * n], &want, &format!("n {n}, shared history, candidate {b}"));
+        }
+    }
+    let e = m.rollout(&[random_history(&mut rng); 2], &[Control::default(); 3], 3, &mut [State::default(); 3]);
+    assert!(matches!(e, Err(ModelError::Shape { what: "histories", .. })), "{e:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_non_finite_prediction_is_an_error_naming_candidate_and_step() {
+    need_ort();
+    let dir = temp_dir("nonfinite");
+    let mut w = random_mlp(&[FKD_IN, 8, FKD_OUT], 5);
+    // Output 6 (state 1's x) of every row overflows f32 to infinity.
+    w.out_std[6] = 3e38;
+    w.layers[1].bias[6] = 1e3;
+    let mut m = OnnxFkd::load(export(&dir, "inf.onnx", &w, &fkd_metadata())).unwrap();
+    let h = [State::default(); HISTORY];
+    let mut out = [State::default(); 2 * 5];
+    let e = m.rollout(&[h], &[Control { v: 1.0, omega: 0.0 }; 10], 5, &mut out).unwrap_err();
+    assert!(matches!(e, ModelError::NonFinite { candidate: 0, step: 1 }), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn ikd_controls_match_the_reference() {
+    need_ort();
+    let dir = temp_dir("ikd");
+    let w = random_mlp(&[IKD_IN, 16, IKD_OUT], 9);
+    let mut m = OnnxIkd::load(export(&dir, "ikd.onnx", &w, &ikd_metadata())).unwrap();
+    assert_eq!(m.tau_s(), TAU_S);
+    assert!(m.metadata().iter().any(|(k, v)| k == "layout" && v == IKD_LAYOUT));
+    let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+    for _ in 0..5 {
+        let h = random_history(&mut rng);
+        let desired: [State; CHUNK] = random_history(&mut rng);
+        let got = m.controls(&h, &desired).unwrap();
+        let mut row = [0f32; IKD_IN];
+        features::ikd_input(&h, &desired, &mut row);
+        let mut want = [Control::default(); CHUNK];
+        features::ikd_output(&w.forward(&row), &mut want);
+        for (g, e) in got.iter().zip(&want) {
+            assert!(close(g.v, e.v, 1e-4) && close(g.omega, e.omega, 1e-4), "{g:?} vs {e:?}");
+        }
+    }
+    // An IKD file is not an FKD.
+    let e = load_err(&export(&dir, "ikd.onnx", &w, &ikd_metadata()));
+    assert!(e.contains("the FKD contract is [batch, 80]"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Run by `library_problems_are_clear_errors` in a child process (ONNX Runtime loads once per process).
+#[test]
+#[ignore = "a child of library_problems_are_clear_errors"]
+fn child_load_model() {
+    let path = std::env::var("FKD_CHILD_MODEL").expect("FKD_CHILD_MODEL");
+    match OnnxFkd::load(&path) {
+        Ok(_) => println!("CHILD-OK"),
+        Err(e) => println!("CHILD-ERROR: {e}"),
+    }
+}
+
+fn load_in_child(model: &Path, ort_dylib_path: &str) -> String {
+    let out = Command::new(std::env::current_exe().unwrap())
+        .args(["child_load_model", "--exact", "--ignored", "--nocapture", "--test-threads=1"])
+        .env("FKD_CHILD_MODEL", model)
+        .env("ORT_DYLIB_PATH", ort_dylib_path)
+        .output()
+        .unwrap();
+    let so = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "child failed: {so}\n{}", String::from_utf8_lossy(&out.stderr));
+    let line = so.lines().find_map(|l| l.find("CHILD-").map(|i| &l[i..]));
+    line.unwrap_or_else(|| panic!("no result from the child: {so}")).to_string()
+}
+
+#[test]
+fn library_problems_are_clear_errors() {
+    need_ort();
+    let dir = temp_dir("library");
+    let model = export(&dir, "fkd.onnx", &random_mlp(&[FKD_IN, 8, FKD_OUT], 3), &fkd_metadata());
+    let e = load_in_child(&model, "/nonexistent/libonnxruntime.so.1.31.1");
+    assert!(e.contains("ONNX Runtime library not found"), "{e}");
+    assert!(e.contains("ORT_DYLIB_PATH is /nonexistent/libonnxruntime.so.1.31.1, which is not a file"), "{e}");
+    assert!(e.contains("scripts/setup"), "{e}");
+    // A shared library that is not ONNX Runtime: the wheel's providers_shared library.
+    let lib = fkd_learn::onnx_model::runtime_library().unwrap();
+    let foreign = lib.with_file_name("libonnxruntime_providers_shared.so");
+    if foreign.is_file() {
+        let e = load_in_child(&model, &foreign.to_string_lossy());
+        assert!(e.contains("is not an ONNX Runtime library"), "{e}");
+    }
+    // The library the parent found works the same when named explicitly.
+    assert_eq!(load_in_child(&model, &lib.to_string_lossy()), "CHILD-OK");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
