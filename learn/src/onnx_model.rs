@@ -718,6 +718,14 @@ mod tests {
     }
 
     #[test]
+    fn models_can_move_to_another_thread() {
+        fn is_send<T: Send>() {}
+        is_send::<OnnxFkd>();
+        is_send::<OnnxIkd>();
+        is_send::<MlpFkd>();
+    }
+
+    #[test]
     fn contract_metadata_has_the_required_keys() {
         for (md, layout) in [(fkd_metadata(), FKD_LAYOUT), (ikd_metadata(), IKD_LAYOUT)] {
             let get = |k: &str| md.iter().find(|(key, _)| key == k).map(|(_, v)| v.clone()).unwrap();
