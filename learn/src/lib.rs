@@ -5,3 +5,5 @@ pub mod features;
 pub mod frame;
 pub mod mlp;
 pub mod model;
+pub mod onnx_export;
+pub mod onnx_model;
