@@ -1,6 +1,6 @@
 //! The `ForwardModel` trait: what the optimizer (and the evaluation) asks of any dynamics model, and the two
 //! models that need no learning: the kinematic bicycle (the ablation) and constant velocity (the floor).
-//! The learned FKD over ONNX Runtime implements the same trait (`onnx` module); the simulator's true dynamics
+//! The learned FKD over ONNX Runtime implements the same trait (`onnx_model::OnnxFkd`); the simulator's true dynamics
 //! do too (the oracle, with the optimizer issue).
 
 use fkd_common::{Control, State};
