@@ -1,6 +1,7 @@
 //! Optim-FKD learning: the model contract (frame, tensor layout), the `ForwardModel` trait with the models
 //! that need no learning, and (growing) the dataset, recurrent training, ONNX export and inference.
 
+pub mod dataset;
 pub mod features;
 pub mod frame;
 pub mod mlp;
