@@ -6,3 +6,4 @@ pub mod features;
 pub mod frame;
 pub mod mlp;
 pub mod model;
+pub mod train;

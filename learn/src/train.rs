@@ -1,0 +1,1150 @@
+//! FKD and IKD training with candle on the CPU.
+//!
+//! **FKD, recurrent over t_pred = 3 s.** A window ([`crate::dataset::Window`]) is unrolled in 6 model calls.
+//! Call 1 takes the true history, in the frame of its newest state (exactly [`features::fkd_input`]), and
+//! the first 10 controls. Every later call takes as its history the previous call's 10 *predicted* states,
+//! re-expressed in the frame of the newest of them ([`reframe`], the tensor version of what
+//! [`features::fkd_input`] does to a history, so gradients flow through it) and the next 10 controls.
+//!
+//! **The loss frame.** Each call predicts in its own frame; its prediction is carried back to the window's
+//! frame (the frame of the true newest history state, the frame of call 1) by composing the poses of the
+//! calls before it ([`to_outer`]). The loss is the mean over every predicted state of all 6 calls and every
+//! state component of `((predicted - true) / s_d)^2`, both in the window's frame, where `s_d` is the scale of
+//! state component `d` (x, y, theta, vx, vy, omega): the root mean square of the output normalization's
+//! standard deviations of that component over the 10 steps of one call. So the loss of call 1 is the usual
+//! normalized-output MSE, and later calls' errors weigh in the same units (no per-horizon rescaling that
+//! would discount the long-horizon position error the model is meant to get right).
+//!
+//! **Normalization** (mean and standard deviation of every input and output column; 1 where a column is
+//! constant, e.g. the newest history state's pose, which is zero in its own frame) is computed from the
+//! training windows' first calls and stored in [`MlpWeights`]; the network sees normalized inputs and
+//! produces normalized outputs.
+//!
+//! **IKD** baseline: the same architecture, data, batches and number of iterations; input
+//! [`features::ikd_input`]`(history, desired = the true next 10 states)`, output the 10 executed controls;
+//! one call per window, loss the normalized-output MSE.
+//!
+//! Adam (candle's AdamW with weight decay 0), seeded initialization and batch order: the same seed and data
+//! give the same weights.
+
+use std::io::Write;
+use std::time::Instant;
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{AdamW, Linear, Optimizer, ParamsAdamW};
+use fkd_common::{Control, State};
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+use crate::dataset::{Dataset, DatasetConfig, DatasetCounts, Window, CHUNKS, HORIZON};
+use crate::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use crate::mlp::{Dense, MlpWeights};
+use crate::model::{ForwardModel, KinematicBicycle, CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
+
+pub type Result<T> = std::result::Result<T, TrainError>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("candle: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("invalid training configuration: {0}")]
+    Config(String),
+    #[error("training diverged: the {model} loss became {loss} in epoch {epoch}")]
+    Diverged { model: &'static str, loss: f32, epoch: usize },
+}
+
+/// Hyper-parameters.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainConfig {
+    /// Width of every hidden layer.
+    pub hidden: usize,
+    /// Number of hidden layers.
+    pub layers: usize,
+    pub epochs: usize,
+    /// Adam's learning rate at the start ...
+    pub lr: f64,
+    /// ... decayed along a cosine to this at the last iteration (`lr_final = lr`: constant).
+    pub lr_final: f64,
+    pub batch: usize,
+    pub seed: u64,
+    /// Print a progress line on stderr.
+    #[serde(skip)]
+    pub progress: bool,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self { hidden: 256, layers: 6, epochs: 10, lr: 1e-3, lr_final: 1e-5, batch: 256, seed: 0, progress: false }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<()> {
+        if self.hidden == 0 || self.layers == 0 || self.epochs == 0 || self.batch == 0 {
+            return Err(TrainError::Config(format!(
+                "hidden {}, layers {}, epochs {} and batch {} must all be at least 1",
+                self.hidden, self.layers, self.epochs, self.batch
+            )));
+        }
+        if !(self.lr.is_finite() && self.lr > 0.0 && self.lr_final.is_finite() && self.lr_final > 0.0) {
+            return Err(TrainError::Config(format!(
+                "learning rate {} (final {}): expected positive numbers",
+                self.lr, self.lr_final
+            )));
+        }
+        Ok(())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// The frame in tensors.
+
+/// Column `d` of a `[B, n, 6]` state tensor, as `[B, n, 1]`.
+fn col(t: &Tensor, d: usize) -> Result<Tensor> {
+    Ok(t.narrow(2, d, 1)?)
+}
+
+/// `states [B, n, 6]` in the frame of each row's newest state `states[:, n-1]`: the tensor version of the
+/// history part of [`features::fkd_input`] (positions rotated and translated, heading relative, body
+/// twist unchanged).
+pub fn reframe(states: &Tensor) -> Result<Tensor> {
+    let n = states.dim(1)?;
+    let origin = states.narrow(1, n - 1, 1)?;
+    let (ox, oy, oth) = (col(&origin, 0)?, col(&origin, 1)?, col(&origin, 2)?);
+    let (c, s) = (oth.cos()?, oth.sin()?);
+    let dx = col(states, 0)?.broadcast_sub(&ox)?;
+    let dy = col(states, 1)?.broadcast_sub(&oy)?;
+    let lx = (dx.broadcast_mul(&c)? + dy.broadcast_mul(&s)?)?;
+    let ly = (dy.broadcast_mul(&c)? - dx.broadcast_mul(&s)?)?;
+    let th = col(states, 2)?.broadcast_sub(&oth)?;
+    Ok(Tensor::cat(&[&lx, &ly, &th, &states.narrow(2, 3, 3)?], 2)?)
+}
+
+/// `local [B, n, 6]`, expressed in the frame of `pose [B, 1, 6]` (its x, y, theta), back in the frame `pose`
+/// is expressed in: the tensor version of [`crate::frame::to_world`].
+pub fn to_outer(pose: &Tensor, local: &Tensor) -> Result<Tensor> {
+    let (px, py, pth) = (col(pose, 0)?, col(pose, 1)?, col(pose, 2)?);
+    let (c, s) = (pth.cos()?, pth.sin()?);
+    let (lx, ly) = (col(local, 0)?, col(local, 1)?);
+    let x = (lx.broadcast_mul(&c)? - ly.broadcast_mul(&s)?)?.broadcast_add(&px)?;
+    let y = (lx.broadcast_mul(&s)? + ly.broadcast_mul(&c)?)?.broadcast_add(&py)?;
+    let th = col(local, 2)?.broadcast_add(&pth)?;
+    Ok(Tensor::cat(&[&x, &y, &th, &local.narrow(2, 3, 3)?], 2)?)
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// The network.
+
+/// Per-column normalization.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Normalization {
+    pub in_mean: Vec<f32>,
+    pub in_std: Vec<f32>,
+    pub out_mean: Vec<f32>,
+    pub out_std: Vec<f32>,
+}
+
+/// Mean and standard deviation of every column of row-major `rows` (`cols` wide); 1 for a constant column.
+pub fn column_stats(rows: &[f32], cols: usize) -> (Vec<f32>, Vec<f32>) {
+    let n = (rows.len() / cols).max(1) as f64;
+    let mut sum = vec![0f64; cols];
+    for r in rows.chunks_exact(cols) {
+        for (s, v) in sum.iter_mut().zip(r) {
+            *s += *v as f64;
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / n).collect();
+    let mut var = vec![0f64; cols];
+    for r in rows.chunks_exact(cols) {
+        for ((q, v), m) in var.iter_mut().zip(r).zip(&mean) {
+            *q += (*v as f64 - m).powi(2);
+        }
+    }
+    let std = var.iter().map(|q| (q / n).sqrt()).map(|s| if s > 1e-6 { s as f32 } else { 1.0 }).collect();
+    (mean.iter().map(|m| *m as f32).collect(), std)
+}
+
+/// An MLP in candle: `net((x - in_mean) / in_std) * out_std + out_mean`, ReLU between layers.
+pub struct Mlp {
+    linears: Vec<Linear>,
+    in_mean: Tensor,
+    in_std: Tensor,
+    out_mean: Tensor,
+    out_std: Tensor,
+}
+
+fn row(v: &[f32], dev: &Device) -> Result<Tensor> {
+    Ok(Tensor::from_slice(v, (1, v.len()), dev)?)
+}
+
+impl Mlp {
+    fn new(linears: Vec<Linear>, norm: &Normalization, dev: &Device) -> Result<Self> {
+        Ok(Self {
+            linears,
+            in_mean: row(&norm.in_mean, dev)?,
+            in_std: row(&norm.in_std, dev)?,
+            out_mean: row(&norm.out_mean, dev)?,
+            out_std: row(&norm.out_std, dev)?,
+        })
+    }
+
+    /// The network on exported weights (no gradients).
+    pub fn from_weights(w: &MlpWeights, dev: &Device) -> Result<Self> {
+        w.validate().map_err(TrainError::Config)?;
+        let linears = w
+            .layers
+            .iter()
+            .map(|l| {
+                Ok(Linear::new(
+                    Tensor::from_slice(&l.weight, (l.outputs, l.inputs), dev)?,
+                    Some(Tensor::from_slice(&l.bias, l.outputs, dev)?),
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let norm = Normalization {
+            in_mean: w.in_mean.clone(),
+            in_std: w.in_std.clone(),
+            out_mean: w.out_mean.clone(),
+            out_std: w.out_std.clone(),
+        };
+        Self::new(linears, &norm, dev)
+    }
+
+    /// Normalized input → normalized output. The bias is added as `ones [B, 1] x bias [1, out]`: the same
+    /// numbers as a broadcast add, but its gradient is a matrix product instead of candle's much slower
+    /// reduction over the batch.
+    pub fn forward_normalized(&self, xn: &Tensor) -> Result<Tensor> {
+        let mut h = xn.clone();
+        let ones = Tensor::ones((xn.dim(0)?, 1), DType::F32, xn.device())?;
+        for (i, l) in self.linears.iter().enumerate() {
+            let b = l.bias().expect("every layer has a bias").unsqueeze(0)?;
+            h = (h.matmul(&l.weight().t()?)? + ones.matmul(&b)?)?;
+            if i + 1 < self.linears.len() {
+                h = h.relu()?;
+            }
+        }
+        Ok(h)
+    }
+
+    pub fn normalize_input(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.broadcast_sub(&self.in_mean)?.broadcast_div(&self.in_std)?)
+    }
+
+    pub fn denormalize_output(&self, yn: &Tensor) -> Result<Tensor> {
+        Ok(yn.broadcast_mul(&self.out_std)?.broadcast_add(&self.out_mean)?)
+    }
+
+    /// Raw SI input `[B, in]` → raw SI output `[B, out]` (what the exported model computes).
+    pub fn predict(&self, x: &Tensor) -> Result<Tensor> {
+        self.denormalize_output(&self.forward_normalized(&self.normalize_input(x)?)?)
+    }
+}
+
+/// The trainable parameters of an MLP and its normalization.
+pub struct Trainable {
+    /// `(weight [out, in], bias [out])` per layer.
+    params: Vec<(Var, Var)>,
+    norm: Normalization,
+    dev: Device,
+}
+
+impl Trainable {
+    /// `inputs → hidden × layers → outputs`, initialized from `seed`: He-uniform weights for the ReLU layers,
+    /// zero biases, and a zero last layer, so the untrained network predicts the mean output (a random one
+    /// fed back into itself over 6 calls grows without bound).
+    pub fn new(
+        inputs: usize,
+        outputs: usize,
+        hidden: usize,
+        layers: usize,
+        norm: Normalization,
+        seed: u64,
+    ) -> Result<Self> {
+        let dev = Device::Cpu;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let mut sizes = vec![inputs];
+        sizes.extend(std::iter::repeat_n(hidden, layers));
+        sizes.push(outputs);
+        let mut params = Vec::new();
+        for (i, w) in sizes.windows(2).enumerate() {
+            let (n_in, n_out) = (w[0], w[1]);
+            let last = i + 2 == sizes.len();
+            let bound = (6.0 / n_in as f32).sqrt();
+            let weight: Vec<f32> =
+                (0..n_in * n_out).map(|_| if last { 0.0 } else { rng.random_range(-bound..bound) }).collect();
+            let wt = Var::from_tensor(&Tensor::from_vec(weight, (n_out, n_in), &dev)?)?;
+            let bt = Var::from_tensor(&Tensor::zeros(n_out, DType::F32, &dev)?)?;
+            params.push((wt, bt));
+        }
+        Ok(Self { params, norm, dev })
+    }
+
+    /// Trainable parameters starting from exported weights.
+    pub fn from_weights(w: &MlpWeights) -> Result<Self> {
+        w.validate().map_err(TrainError::Config)?;
+        let dev = Device::Cpu;
+        let params = w
+            .layers
+            .iter()
+            .map(|l| {
+                Ok((
+                    Var::from_tensor(&Tensor::from_slice(&l.weight, (l.outputs, l.inputs), &dev)?)?,
+                    Var::from_tensor(&Tensor::from_slice(&l.bias, l.outputs, &dev)?)?,
+                ))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let norm = Normalization {
+            in_mean: w.in_mean.clone(),
+            in_std: w.in_std.clone(),
+            out_mean: w.out_mean.clone(),
+            out_std: w.out_std.clone(),
+        };
+        Ok(Self { params, norm, dev })
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        self.params.iter().flat_map(|(w, b)| [w.clone(), b.clone()]).collect()
+    }
+
+    /// The network on the variables (gradients flow to them).
+    pub fn mlp(&self) -> Result<Mlp> {
+        let l = self.params.iter().map(|(w, b)| Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone())));
+        Mlp::new(l.collect(), &self.norm, &self.dev)
+    }
+
+    /// The network on a snapshot of the variables (no gradients).
+    pub fn mlp_detached(&self) -> Result<Mlp> {
+        let l = self.params.iter().map(|(w, b)| Linear::new(w.as_tensor().detach(), Some(b.as_tensor().detach())));
+        Mlp::new(l.collect(), &self.norm, &self.dev)
+    }
+
+    /// The weights as plain numbers.
+    pub fn export(&self) -> Result<MlpWeights> {
+        let layers = self
+            .params
+            .iter()
+            .map(|(w, b)| {
+                let (outputs, inputs) = w.as_tensor().dims2()?;
+                Ok(Dense {
+                    inputs,
+                    outputs,
+                    weight: w.as_tensor().flatten_all()?.to_vec1::<f32>()?,
+                    bias: b.as_tensor().to_vec1::<f32>()?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(MlpWeights {
+            layers,
+            in_mean: self.norm.in_mean.clone(),
+            in_std: self.norm.in_std.clone(),
+            out_mean: self.norm.out_mean.clone(),
+            out_std: self.norm.out_std.clone(),
+        })
+    }
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Batches.
+
+/// A batch of windows as flat f32 rows.
+#[derive(Debug, Clone, Default)]
+pub struct Rows {
+    pub n: usize,
+    /// `[n, 60]`: the true history in the window's frame (the first 60 columns of `fkd_input`).
+    pub hist: Vec<f32>,
+    /// `[n, 120]`: the 60 controls `(v, omega)`.
+    pub controls: Vec<f32>,
+    /// `[n, 360]`: the 60 true future states in the window's frame.
+    pub future: Vec<f32>,
+    /// `[n, 120]`: `ikd_input(history, the first 10 future states)`.
+    pub ikd_in: Vec<f32>,
+    /// `[n, 20]`: the first 10 controls (the IKD target).
+    pub ikd_out: Vec<f32>,
+}
+
+impl Rows {
+    pub fn push(&mut self, w: &Window) {
+        let mut fkd = [0f32; FKD_IN];
+        let origin = features::fkd_input(&w.history, &w.controls[..CHUNK], &mut fkd);
+        self.hist.extend_from_slice(&fkd[..HISTORY * STATE_DIM]);
+        for c in &w.controls {
+            self.controls.extend_from_slice(&[c.v as f32, c.omega as f32]);
+        }
+        let mut chunk = [0f32; FKD_OUT];
+        for c in 0..CHUNKS {
+            features::fkd_target(&origin, &w.future[c * CHUNK..(c + 1) * CHUNK], &mut chunk);
+            self.future.extend_from_slice(&chunk);
+        }
+        let mut ikd = [0f32; IKD_IN];
+        features::ikd_input(&w.history, &w.future[..CHUNK], &mut ikd);
+        self.ikd_in.extend_from_slice(&ikd);
+        self.ikd_out.extend_from_slice(&self.controls[self.controls.len() - HORIZON * CONTROL_DIM..][..IKD_OUT]);
+        self.n += 1;
+    }
+
+    pub fn from_windows<'a>(ws: impl IntoIterator<Item = &'a Window>) -> Self {
+        let mut r = Self::default();
+        ws.into_iter().for_each(|w| r.push(w));
+        r
+    }
+
+    fn tensor(v: &[f32], n: usize, dev: &Device) -> Result<Tensor> {
+        Ok(Tensor::from_slice(v, (n, v.len() / n.max(1)), dev)?)
+    }
+}
+
+/// The first call's FKD inputs `[n, 80]` of a batch (history then the first 10 controls).
+fn fkd_first_inputs(r: &Rows) -> Vec<f32> {
+    let mut out = Vec::with_capacity(r.n * FKD_IN);
+    for i in 0..r.n {
+        out.extend_from_slice(&r.hist[i * 60..(i + 1) * 60]);
+        out.extend_from_slice(&r.controls[i * 120..i * 120 + 20]);
+    }
+    out
+}
+
+/// The first call's FKD targets `[n, 60]` (chunk 1 of the future, which is in the first call's frame).
+fn fkd_first_targets(r: &Rows) -> Vec<f32> {
+    let mut out = Vec::with_capacity(r.n * FKD_OUT);
+    for i in 0..r.n {
+        out.extend_from_slice(&r.future[i * 360..i * 360 + 60]);
+    }
+    out
+}
+
+/// The recurrent open-loop rollout over 6 calls: `hist [B, 60]` (window frame), `controls [B, 120]` →
+/// the 60 predicted states `[B, 360]` in the window's frame.
+pub fn rollout(mlp: &Mlp, hist: &Tensor, controls: &Tensor) -> Result<Tensor> {
+    let b = hist.dim(0)?;
+    let mut h = hist.clone();
+    let mut pose: Option<Tensor> = None; // the frame of the current call, in the window's frame
+    let mut outs = Vec::with_capacity(CHUNKS);
+    for c in 0..CHUNKS {
+        let u = controls.narrow(1, c * CHUNK * CONTROL_DIM, CHUNK * CONTROL_DIM)?;
+        let y = mlp.predict(&Tensor::cat(&[&h, &u], 1)?)?.reshape((b, CHUNK, STATE_DIM))?;
+        let y_win = match &pose {
+            None => y.clone(),
+            Some(p) => to_outer(p, &y)?,
+        };
+        h = reframe(&y)?.reshape((b, HISTORY * STATE_DIM))?;
+        pose = Some(y_win.narrow(1, CHUNK - 1, 1)?);
+        outs.push(y_win.reshape((b, CHUNK * STATE_DIM))?);
+    }
+    Ok(Tensor::cat(&outs, 1)?)
+}
+
+/// The loss scale of every state component (module docs), tiled to the 360 columns of a rollout.
+fn fkd_loss_scale(norm: &Normalization) -> Vec<f32> {
+    let s: Vec<f32> = (0..STATE_DIM)
+        .map(|d| ((0..CHUNK).map(|i| norm.out_std[i * STATE_DIM + d].powi(2)).sum::<f32>() / CHUNK as f32).sqrt())
+        .collect();
+    (0..HORIZON * STATE_DIM).map(|j| s[j % STATE_DIM]).collect()
+}
+
+fn scaled_mse(pred: &Tensor, target: &Tensor, inv_scale: &Tensor) -> Result<Tensor> {
+    Ok((pred - target)?.broadcast_mul(inv_scale)?.sqr()?.mean_all()?)
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Training.
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EpochLoss {
+    pub epoch: usize,
+    pub train_loss: f32,
+    pub val_loss: f32,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelSummary {
+    pub inputs: usize,
+    pub outputs: usize,
+    pub loss: String,
+    pub iterations: usize,
+    pub epochs: Vec<EpochLoss>,
+    pub final_train_loss: f32,
+    pub final_val_loss: f32,
+    /// Wall time of training (validation passes included) [s].
+    pub seconds: f64,
+    /// Training windows per second of optimization (forward + backward + Adam; validation excluded).
+    pub samples_per_s: f64,
+}
+
+/// Errors at one horizon.
+#[derive(Debug, Clone, Serialize)]
+pub struct HorizonError {
+    pub horizon_s: f64,
+    pub pos_median_m: f64,
+    pub pos_mean_m: f64,
+    pub pos_p90_m: f64,
+    pub heading_median_rad: f64,
+    pub heading_mean_rad: f64,
+}
+
+/// Open-loop validation errors of the FKD and of the kinematic bicycle, for one speed band.
+#[derive(Debug, Clone, Serialize)]
+pub struct BandErrors {
+    /// `"all"`, `"< 1.5 m/s"`, `"1.5-2.5 m/s"`, `"> 2.5 m/s"` (speed over ground at t_a).
+    pub band: String,
+    pub windows: usize,
+    pub fkd: Vec<HorizonError>,
+    pub bicycle: Vec<HorizonError>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainSummary {
+    pub data: DatasetCounts,
+    pub dataset_config: DatasetConfig,
+    pub train_config: TrainConfig,
+    pub threads: usize,
+    pub fkd: ModelSummary,
+    pub ikd: ModelSummary,
+    /// IKD on the validation windows: RMS error of the predicted controls (v [m/s], omega [rad/s]).
+    pub ikd_val_rmse_v: f64,
+    pub ikd_val_rmse_omega: f64,
+    /// FKD (recurrent, open loop over 3 s) and the bicycle `KinematicBicycle::new(tau, 0.324, 0.499)` on the
+    /// validation windows, at 0.5 / 1 / 2 / 3 s.
+    pub validation: Vec<BandErrors>,
+    pub seconds: f64,
+}
+
+/// What training produces.
+pub struct Trained {
+    pub fkd: MlpWeights,
+    pub ikd: MlpWeights,
+    pub summary: TrainSummary,
+}
+
+/// The batch order of an epoch (the same for the FKD and the IKD).
+fn epoch_order(seed: u64, epoch: usize, n: usize) -> Vec<usize> {
+    use rand::seq::SliceRandom;
+    let mut o: Vec<usize> = (0..n).collect();
+    o.shuffle(&mut rand::rngs::StdRng::seed_from_u64(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ epoch as u64));
+    o
+}
+
+struct Progress {
+    on: bool,
+    name: &'static str,
+    last: Instant,
+}
+
+impl Progress {
+    /// `epoch` and `done` are `(this, of)` pairs.
+    fn update(
+        &mut self,
+        (epoch, epochs): (usize, usize),
+        (done, total): (usize, usize),
+        loss: f64,
+        rate: f64,
+        eta_s: f64,
+    ) {
+        if !self.on || (self.last.elapsed().as_secs_f64() < 0.25 && done < total) {
+            return;
+        }
+        self.last = Instant::now();
+        let width = 30;
+        let filled = done * width / total.max(1);
+        let bar: String = (0..width).map(|i| if i < filled { '#' } else { '.' }).collect();
+        eprint!(
+            "\r{} epoch {epoch}/{epochs} [{bar}] {:3}% loss {loss:.5} {rate:.0} samples/s eta {}   ",
+            self.name,
+            done * 100 / total.max(1),
+            fmt_s(eta_s)
+        );
+        let _ = std::io::stderr().flush();
+    }
+    fn line(&self, s: &str) {
+        if self.on {
+            eprintln!("\r{s}{:20}", "");
+        }
+    }
+}
+
+fn fmt_s(s: f64) -> String {
+    let s = s.max(0.0).round() as u64;
+    if s >= 60 {
+        format!("{}m{:02}s", s / 60, s % 60)
+    } else {
+        format!("{s}s")
+    }
+}
+
+/// Which model a training loop trains.
+#[derive(Clone, Copy)]
+enum Kind {
+    Fkd,
+    Ikd,
+}
+
+struct Loss {
+    kind: Kind,
+    /// FKD: 1 / the loss scale per rollout column; IKD: 1 / out_std.
+    inv_scale: Tensor,
+}
+
+impl Loss {
+    fn batch(&self, mlp: &Mlp, r: &Rows, dev: &Device) -> Result<Tensor> {
+        match self.kind {
+            Kind::Fkd => {
+                let pred = rollout(mlp, &Rows::tensor(&r.hist, r.n, dev)?, &Rows::tensor(&r.controls, r.n, dev)?)?;
+                scaled_mse(&pred, &Rows::tensor(&r.future, r.n, dev)?, &self.inv_scale)
+            }
+            Kind::Ikd => {
+                let pred = mlp.predict(&Rows::tensor(&r.ikd_in, r.n, dev)?)?;
+                scaled_mse(&pred, &Rows::tensor(&r.ikd_out, r.n, dev)?, &self.inv_scale)
+            }
+        }
+    }
+}
+
+/// The validation windows, materialized once.
+struct ValSet {
+    batches: Vec<Rows>,
+}
+
+impl ValSet {
+    fn new(ds: &Dataset, batch: usize) -> Self {
+        let idx: Vec<usize> = (0..ds.val_windows.len()).collect();
+        Self {
+            batches: idx
+                .chunks(batch.max(1))
+                .map(|c| Rows::from_windows(c.iter().map(|&i| ds.val_window(i)).collect::<Vec<_>>().iter()))
+                .collect(),
+        }
+    }
+
+    fn loss(&self, loss: &Loss, mlp: &Mlp, dev: &Device) -> Result<f32> {
+        let (mut sum, mut n) = (0f64, 0usize);
+        for r in &self.batches {
+            sum += loss.batch(mlp, r, dev)?.to_scalar::<f32>()? as f64 * r.n as f64;
+            n += r.n;
+        }
+        Ok((sum / n.max(1) as f64) as f32)
+    }
+}
+
+fn train_one(
+    kind: Kind,
+    ds: &Dataset,
+    val: &ValSet,
+    net: &Trainable,
+    loss: &Loss,
+    cfg: &TrainConfig,
+) -> Result<ModelSummary> {
+    let dev = &net.dev;
+    let name = match kind {
+        Kind::Fkd => "fkd",
+        Kind::Ikd => "ikd",
+    };
+    let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
+    let mut opt = AdamW::new(net.vars(), params)?;
+    let n = ds.train_windows.len();
+    let mut progress = Progress { on: cfg.progress, name, last: Instant::now() };
+    let t_start = Instant::now();
+    let mut opt_s = 0.0;
+    let mut iterations = 0;
+    let mut samples = 0usize;
+    let mut epochs = Vec::new();
+    let total = cfg.epochs * n.div_ceil(cfg.batch);
+    for epoch in 0..cfg.epochs {
+        let t_epoch = Instant::now();
+        let order = epoch_order(cfg.seed, epoch, n);
+        let (mut sum, mut seen) = (0f64, 0usize);
+        for idx in order.chunks(cfg.batch) {
+            let t0 = Instant::now();
+            let ws: Vec<Window> = idx.iter().map(|&i| ds.train_window(i)).collect();
+            let rows = Rows::from_windows(&ws);
+            let l = loss.batch(&net.mlp()?, &rows, dev)?;
+            opt.set_learning_rate(cosine_lr(cfg, iterations, total));
+            opt.backward_step(&l)?;
+            let lv = l.to_scalar::<f32>()?;
+            if !lv.is_finite() {
+                return Err(TrainError::Diverged { model: name, loss: lv, epoch: epoch + 1 });
+            }
+            opt_s += t0.elapsed().as_secs_f64();
+            iterations += 1;
+            samples += idx.len();
+            sum += lv as f64 * idx.len() as f64;
+            seen += idx.len();
+            let rate = samples as f64 / opt_s.max(1e-9);
+            let eta = ((cfg.epochs - epoch) * n - seen) as f64 / rate;
+            progress.update((epoch + 1, cfg.epochs), (seen, n), sum / seen as f64, rate, eta);
+        }
+        let train_loss = (sum / seen.max(1) as f64) as f32;
+        let val_loss = val.loss(loss, &net.mlp_detached()?, dev)?;
+        let e = EpochLoss { epoch: epoch + 1, train_loss, val_loss, seconds: t_epoch.elapsed().as_secs_f64() };
+        progress.line(&format!(
+            "{name} epoch {}/{}: train loss {:.5}, validation loss {:.5} ({:.1} s)",
+            e.epoch, cfg.epochs, e.train_loss, e.val_loss, e.seconds
+        ));
+        epochs.push(e);
+    }
+    let last = epochs.last().expect("at least one epoch");
+    let (inputs, outputs, loss_name) = match kind {
+        Kind::Fkd => (
+            FKD_IN,
+            FKD_OUT,
+            "recurrent over 6 calls (3 s): mean over the 60 predicted states of ((pred - true) / s_d)^2 in the \
+             frame of the true newest history state; s_d per state component from the output normalization",
+        ),
+        Kind::Ikd => (IKD_IN, IKD_OUT, "one call: mean of ((pred - true) / out_std)^2 over the 20 control values"),
+    };
+    Ok(ModelSummary {
+        inputs,
+        outputs,
+        loss: loss_name.into(),
+        iterations,
+        final_train_loss: last.train_loss,
+        final_val_loss: last.val_loss,
+        epochs,
+        seconds: t_start.elapsed().as_secs_f64(),
+        samples_per_s: samples as f64 / opt_s.max(1e-9),
+    })
+}
+
+/// The learning rate of iteration `i` of `total`: a cosine from `lr` to `lr_final`.
+fn cosine_lr(cfg: &TrainConfig, i: usize, total: usize) -> f64 {
+    let p = i as f64 / (total.max(2) - 1) as f64;
+    cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())
+}
+
+/// Normalization of the FKD (first calls) and the IKD from the training windows.
+pub fn normalizations(ds: &Dataset) -> (Normalization, Normalization) {
+    let mut rows = Rows::default();
+    for i in 0..ds.train_windows.len() {
+        rows.push(&ds.train_window(i));
+    }
+    let (fi_m, fi_s) = column_stats(&fkd_first_inputs(&rows), FKD_IN);
+    let (fo_m, fo_s) = column_stats(&fkd_first_targets(&rows), FKD_OUT);
+    let (ii_m, ii_s) = column_stats(&rows.ikd_in, IKD_IN);
+    let (io_m, io_s) = column_stats(&rows.ikd_out, IKD_OUT);
+    (
+        Normalization { in_mean: fi_m, in_std: fi_s, out_mean: fo_m, out_std: fo_s },
+        Normalization { in_mean: ii_m, in_std: ii_s, out_mean: io_m, out_std: io_s },
+    )
+}
+
+/// Trains the FKD and the IKD on `ds` and evaluates them on its validation windows.
+pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
+    cfg.validate()?;
+    if ds.train_windows.is_empty() || ds.val_windows.is_empty() {
+        return Err(TrainError::Config(format!(
+            "{} training and {} validation windows: need at least one of each",
+            ds.train_windows.len(),
+            ds.val_windows.len()
+        )));
+    }
+    let t_start = Instant::now();
+    let (fkd_norm, ikd_norm) = normalizations(ds);
+    let dev = Device::Cpu;
+    let val = ValSet::new(ds, 1024);
+
+    let inv = |s: Vec<f32>| -> Result<Tensor> { row(&s.iter().map(|v| 1.0 / v).collect::<Vec<_>>(), &dev) };
+    let fkd_loss = Loss { kind: Kind::Fkd, inv_scale: inv(fkd_loss_scale(&fkd_norm))? };
+    let ikd_loss = Loss { kind: Kind::Ikd, inv_scale: inv(ikd_norm.out_std.clone())? };
+
+    let fkd_net = Trainable::new(FKD_IN, FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
+    let fkd_summary = train_one(Kind::Fkd, ds, &val, &fkd_net, &fkd_loss, cfg)?;
+    let ikd_net = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
+    let ikd_summary = train_one(Kind::Ikd, ds, &val, &ikd_net, &ikd_loss, cfg)?;
+
+    let fkd = fkd_net.export()?;
+    let ikd = ikd_net.export()?;
+    let validation = evaluate(ds, &fkd_net.mlp_detached()?, &val)?;
+    let (rv, rw) = ikd_rmse(&ikd_net.mlp_detached()?, &val, &dev)?;
+    let summary = TrainSummary {
+        data: ds.counts.clone(),
+        dataset_config: ds.config.clone(),
+        train_config: cfg.clone(),
+        threads: candle_core::utils::get_num_threads(),
+        fkd: fkd_summary,
+        ikd: ikd_summary,
+        ikd_val_rmse_v: rv,
+        ikd_val_rmse_omega: rw,
+        validation,
+        seconds: t_start.elapsed().as_secs_f64(),
+    };
+    Ok(Trained { fkd, ikd, summary })
+}
+
+fn ikd_rmse(mlp: &Mlp, val: &ValSet, dev: &Device) -> Result<(f64, f64)> {
+    let (mut sv, mut sw, mut n) = (0f64, 0f64, 0usize);
+    for r in &val.batches {
+        let p = mlp.predict(&Rows::tensor(&r.ikd_in, r.n, dev)?)?.flatten_all()?.to_vec1::<f32>()?;
+        for (j, (a, b)) in p.iter().zip(&r.ikd_out).enumerate() {
+            let e = (*a as f64 - *b as f64).powi(2);
+            if j % 2 == 0 {
+                sv += e
+            } else {
+                sw += e
+            }
+        }
+        n += r.n * CHUNK;
+    }
+    Ok(((sv / n.max(1) as f64).sqrt(), (sw / n.max(1) as f64).sqrt()))
+}
+
+// ---------------------------------------------------------------------------------------------------------
+// Evaluation.
+
+/// Horizons of the validation errors [s].
+pub const EVAL_HORIZONS_S: [f64; 4] = [0.5, 1.0, 2.0, 3.0];
+
+fn wrap(a: f64) -> f64 {
+    a.sin().atan2(a.cos())
+}
+
+fn percentile(v: &mut [f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len() - 1) as f64 * q).round() as usize;
+    v[i]
+}
+
+fn horizon_errors(pos: &[Vec<f64>], head: &[Vec<f64>]) -> Vec<HorizonError> {
+    EVAL_HORIZONS_S
+        .iter()
+        .enumerate()
+        .map(|(h, &horizon_s)| {
+            let (mut p, mut a) = (pos[h].clone(), head[h].clone());
+            let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+            HorizonError {
+                horizon_s,
+                pos_mean_m: mean(&p),
+                heading_mean_rad: mean(&a),
+                pos_median_m: percentile(&mut p, 0.5),
+                pos_p90_m: percentile(&mut p, 0.9),
+                heading_median_rad: percentile(&mut a, 0.5),
+            }
+        })
+        .collect()
+}
+
+/// Per-window errors at the evaluation horizons: `(position [m], heading [rad])`, one entry per horizon.
+pub type WindowErrors = ([f64; 4], [f64; 4]);
+
+/// Errors of predicted states (window frame, 60 of them) against the truth (window frame).
+fn errors(pred: &[f32], truth: &[f32], tau_s: f64) -> WindowErrors {
+    let mut pos = [0.0; 4];
+    let mut head = [0.0; 4];
+    for (h, t) in EVAL_HORIZONS_S.iter().enumerate() {
+        let i = ((t / tau_s).round() as usize).clamp(1, HORIZON) - 1;
+        let (p, q) = (&pred[i * STATE_DIM..], &truth[i * STATE_DIM..]);
+        pos[h] = ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64);
+        head[h] = wrap((p[2] - q[2]) as f64).abs();
+    }
+    (pos, head)
+}
+
+/// The speed bands of the evaluation (speed over ground at t_a).
+pub fn speed_band(v: f64) -> usize {
+    if v < 1.5 {
+        1
+    } else if v <= 2.5 {
+        2
+    } else {
+        3
+    }
+}
+
+const BANDS: [&str; 4] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s"];
+
+/// FKD (open-loop recurrent rollouts) and kinematic-bicycle errors on every validation window, by band.
+fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
+    let tau = ds.config.tau_s;
+    let dev = Device::Cpu;
+    let mut bicycle = KinematicBicycle::new(tau, 0.324, 0.499);
+    let empty = || (vec![Vec::new(); 4], vec![Vec::new(); 4]);
+    let mut fkd_e: Vec<_> = (0..4).map(|_| empty()).collect();
+    let mut bic_e: Vec<_> = (0..4).map(|_| empty()).collect();
+    let mut w_i = 0;
+    for r in &val.batches {
+        let pred = rollout(mlp, &Rows::tensor(&r.hist, r.n, &dev)?, &Rows::tensor(&r.controls, r.n, &dev)?)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
+        for b in 0..r.n {
+            let w = ds.val_window(w_i);
+            w_i += 1;
+            let truth = &r.future[b * 360..(b + 1) * 360];
+            let fe = errors(&pred[b * 360..(b + 1) * 360], truth, tau);
+            let be = bicycle_errors(&mut bicycle, &w, truth, tau);
+            let band = speed_band(w.speed());
+            for (acc, e) in [(&mut fkd_e, fe), (&mut bic_e, be)] {
+                for g in [0, band] {
+                    for h in 0..4 {
+                        acc[g].0[h].push(e.0[h]);
+                        acc[g].1[h].push(e.1[h]);
+                    }
+                }
+            }
+        }
+    }
+    Ok((0..4)
+        .map(|g| BandErrors {
+            band: BANDS[g].into(),
+            windows: fkd_e[g].0[0].len(),
+            fkd: horizon_errors(&fkd_e[g].0, &fkd_e[g].1),
+            bicycle: horizon_errors(&bic_e[g].0, &bic_e[g].1),
+        })
+        .collect())
+}
+
+fn bicycle_errors(m: &mut KinematicBicycle, w: &Window, truth: &[f32], tau: f64) -> WindowErrors {
+    let mut out = [State::default(); HORIZON];
+    let controls: Vec<Control> = w.controls.to_vec();
+    m.rollout(&[w.history], &controls, HORIZON, &mut out).expect("bicycle rollout shapes");
+    let origin = w.history[HISTORY - 1];
+    let mut pred = [0f32; HORIZON * STATE_DIM];
+    for c in 0..CHUNKS {
+        features::fkd_target(&origin, &out[c * CHUNK..(c + 1) * CHUNK], &mut pred[c * 60..(c + 1) * 60]);
+    }
+    errors(&pred, truth, tau)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::Trajectory;
+    use crate::frame::to_world;
+
+    fn rand_state(rng: &mut impl Rng, scale: f64) -> State {
+        State {
+            x: rng.random_range(-scale..scale),
+            y: rng.random_range(-scale..scale),
+            theta: rng.random_range(-7.0..7.0),
+            vx: rng.random_range(-1.0..4.0),
+            vy: rng.random_range(-0.5..0.5),
+            omega: rng.random_range(-2.0..2.0),
+        }
+    }
+
+    fn tensor_of(states: &[[State; HISTORY]]) -> Tensor {
+        let v: Vec<f32> = states.iter().flat_map(|h| h.iter().flat_map(|s| s.to_array().map(|x| x as f32))).collect();
+        Tensor::from_vec(v, (states.len(), HISTORY, STATE_DIM), &Device::Cpu).unwrap()
+    }
+
+    #[test]
+    fn reframing_in_candle_equals_fkd_input() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let hs: Vec<[State; HISTORY]> = (0..64).map(|_| std::array::from_fn(|_| rand_state(&mut rng, 20.0))).collect();
+        let got = reframe(&tensor_of(&hs)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let mut worst = 0f32;
+        for (b, h) in hs.iter().enumerate() {
+            let mut row = [0f32; FKD_IN];
+            features::fkd_input(h, &[Control::default(); CHUNK], &mut row);
+            for j in 0..HISTORY * STATE_DIM {
+                worst = worst.max((row[j] - got[b * 60 + j]).abs());
+            }
+            assert_eq!(&got[b * 60 + 54..b * 60 + 57], &[0.0, 0.0, 0.0], "the newest state is the origin");
+        }
+        assert!(worst < 2e-5, "largest difference {worst}");
+    }
+
+    #[test]
+    fn to_outer_in_candle_equals_to_world() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(2);
+        let poses: Vec<State> = (0..32).map(|_| rand_state(&mut rng, 10.0)).collect();
+        let locals: Vec<[State; HISTORY]> =
+            (0..32).map(|_| std::array::from_fn(|_| rand_state(&mut rng, 3.0))).collect();
+        let pv: Vec<f32> = poses.iter().flat_map(|s| s.to_array().map(|x| x as f32)).collect();
+        let pt = Tensor::from_vec(pv, (32, 1, STATE_DIM), &Device::Cpu).unwrap();
+        let got = to_outer(&pt, &tensor_of(&locals)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (b, (p, l)) in poses.iter().zip(&locals).enumerate() {
+            for (i, s) in l.iter().enumerate() {
+                let want = to_world(p, s).to_array();
+                for d in 0..STATE_DIM {
+                    let g = got[(b * HISTORY + i) * STATE_DIM + d] as f64;
+                    assert!((g - want[d]).abs() < 1e-5, "row {b} state {i} component {d}: {g} vs {}", want[d]);
+                }
+            }
+        }
+    }
+
+    fn random_norm(rng: &mut impl Rng, n_in: usize, n_out: usize) -> Normalization {
+        let mut v = |n: usize, lo: f32, hi: f32| (0..n).map(|_| rng.random_range(lo..hi)).collect::<Vec<f32>>();
+        Normalization {
+            in_mean: v(n_in, -1.0, 1.0),
+            in_std: v(n_in, 0.5, 2.0),
+            out_mean: v(n_out, -1.0, 1.0),
+            out_std: v(n_out, 0.1, 1.0),
+        }
+    }
+
+    /// Random weights of every layer (a fresh network's last layer is zero), exported and loaded back.
+    fn random_net(rng: &mut impl Rng, norm: Normalization, hidden: usize, layers: usize, gain: f32) -> Trainable {
+        let mut w = Trainable::new(FKD_IN, FKD_OUT, hidden, layers, norm, 0).unwrap().export().unwrap();
+        for l in &mut w.layers {
+            let b = gain * (3.0 / l.inputs as f32).sqrt();
+            l.weight.iter_mut().for_each(|v| *v = rng.random_range(-b..b));
+            l.bias.iter_mut().for_each(|v| *v = rng.random_range(-0.1..0.1));
+        }
+        let net = Trainable::from_weights(&w).unwrap();
+        assert_eq!(net.export().unwrap(), w);
+        net
+    }
+
+    #[test]
+    fn a_fresh_network_predicts_the_mean() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let norm = random_norm(&mut rng, FKD_IN, FKD_OUT);
+        let w = Trainable::new(FKD_IN, FKD_OUT, 16, 2, norm.clone(), 1).unwrap().export().unwrap();
+        assert_eq!(w.forward(&[0.5; FKD_IN]), norm.out_mean);
+    }
+
+    #[test]
+    fn candle_forward_equals_the_exported_weights_forward() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let norm = random_norm(&mut rng, FKD_IN, FKD_OUT);
+        let net = random_net(&mut rng, norm, 256, 6, 1.2);
+        let w = net.export().unwrap();
+        w.validate().unwrap();
+        let x: Vec<f32> = (0..16 * FKD_IN).map(|_| rng.random_range(-3.0..3.0)).collect();
+        let xt = Tensor::from_slice(&x, (16, FKD_IN), &Device::Cpu).unwrap();
+        for mlp in [net.mlp().unwrap(), net.mlp_detached().unwrap(), Mlp::from_weights(&w, &Device::Cpu).unwrap()] {
+            let y = mlp.predict(&xt).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let mut worst = 0f32;
+            for b in 0..16 {
+                let r = w.forward(&x[b * FKD_IN..(b + 1) * FKD_IN]);
+                for (a, e) in r.iter().zip(&y[b * FKD_OUT..(b + 1) * FKD_OUT]) {
+                    worst = worst.max((a - e).abs());
+                }
+            }
+            assert!(worst < 1e-5, "largest difference {worst}");
+        }
+    }
+
+    /// The candle rollout equals a rollout in plain numbers through the model contract: `MlpWeights::forward`
+    /// on `features::fkd_input`, back to the world with `features::fkd_output`, the predicted states the
+    /// next call's history.
+    #[test]
+    fn candle_rollout_equals_the_contract_rollout() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let mut norm = random_norm(&mut rng, FKD_IN, FKD_OUT);
+        // Outputs that look like a drive forward, so poses move between calls.
+        for i in 0..CHUNK {
+            norm.out_mean[i * 6] = 0.1 * (i + 1) as f32;
+            norm.out_mean[i * 6 + 2] = 0.02 * (i + 1) as f32;
+        }
+        let net = random_net(&mut rng, norm, 64, 3, 0.5);
+        let w = net.export().unwrap();
+        let windows: Vec<Window> = (0..8)
+            .map(|_| Window {
+                history: std::array::from_fn(|_| rand_state(&mut rng, 5.0)),
+                controls: std::array::from_fn(|_| Control {
+                    v: rng.random_range(0.0..4.0),
+                    omega: rng.random_range(-1.0..1.0),
+                }),
+                future: [State::default(); HORIZON],
+            })
+            .collect();
+        let rows = Rows::from_windows(&windows);
+        let dev = Device::Cpu;
+        let got = rollout(
+            &net.mlp().unwrap(),
+            &Rows::tensor(&rows.hist, 8, &dev).unwrap(),
+            &Rows::tensor(&rows.controls, 8, &dev).unwrap(),
+        )
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+        for (b, win) in windows.iter().enumerate() {
+            let mut hist = win.history;
+            let mut world = Vec::new();
+            for c in 0..CHUNKS {
+                let mut x = [0f32; FKD_IN];
+                let origin = features::fkd_input(&hist, &win.controls[c * CHUNK..(c + 1) * CHUNK], &mut x);
+                let mut out = [State::default(); CHUNK];
+                features::fkd_output(&origin, &w.forward(&x), &mut out);
+                world.extend_from_slice(&out);
+                hist = out;
+            }
+            let origin = win.history[HISTORY - 1];
+            for (i, s) in world.iter().enumerate() {
+                let want = crate::frame::to_local(&origin, s).to_array();
+                for d in 0..STATE_DIM {
+                    let g = got[b * 360 + i * 6 + d] as f64;
+                    assert!(
+                        (g - want[d]).abs() < 2e-4 * want[d].abs().max(1.0),
+                        "window {b} step {i} component {d}: {g} vs {}",
+                        want[d]
+                    );
+                }
+            }
+        }
+    }
+
+    /// A known system: the speed and the turn rate follow the commands with first-order lags, the pose
+    /// integrates them; smooth random commands.
+    pub(crate) fn lag_system(steps: usize, seed: u64) -> Trajectory {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let tau = 0.05;
+        let mut s = State::default();
+        let (mut v, mut w) = (1.0, 0.0);
+        let mut states = Vec::new();
+        let mut controls = Vec::new();
+        for k in 0..steps {
+            if k % 20 == 0 {
+                v = rng.random_range(0.0..3.0);
+                w = rng.random_range(-1.5..1.5);
+            }
+            let c = Control { v, omega: w };
+            states.push(s);
+            controls.push(c);
+            s.vx += 0.3 * (c.v - s.vx);
+            s.omega += 0.5 * (c.omega - s.omega);
+            s.vy = 0.05 * s.vx * s.omega;
+            s.theta += s.omega * tau;
+            s.x += tau * (s.vx * s.theta.cos() - s.vy * s.theta.sin());
+            s.y += tau * (s.vx * s.theta.sin() + s.vy * s.theta.cos());
+        }
+        Trajectory { source: format!("lag{seed}"), t0_ns: 0, states, controls }
+    }
+
+    #[test]
+    fn training_lowers_the_loss_and_is_reproducible() {
+        let ts: Vec<Trajectory> = (0..5).map(|i| lag_system(400, i)).collect();
+        let ds = Dataset::from_trajectories(ts, vec![], DatasetConfig { stride: 2, ..Default::default() }).unwrap();
+        assert!(ds.counts.train_windows > 300 && ds.counts.val_windows > 50, "{:?}", ds.counts);
+        let cfg = TrainConfig {
+            hidden: 32,
+            layers: 2,
+            epochs: 4,
+            lr: 1e-3,
+            lr_final: 1e-4,
+            batch: 64,
+            seed: 5,
+            progress: false,
+        };
+        let a = train(&ds, &cfg).unwrap();
+        let e = &a.summary.fkd.epochs;
+        assert!(e[3].train_loss < 0.5 * e[0].train_loss, "{e:?}");
+        assert!(e[3].val_loss < e[0].val_loss, "{e:?}");
+        let ie = &a.summary.ikd.epochs;
+        assert!(ie[3].train_loss < ie[0].train_loss, "{ie:?}");
+        assert_eq!(a.summary.fkd.iterations, a.summary.ikd.iterations, "the same batches");
+        a.fkd.validate().unwrap();
+        a.ikd.validate().unwrap();
+        assert_eq!((a.fkd.inputs(), a.fkd.outputs(), a.ikd.inputs(), a.ikd.outputs()), (80, 60, 120, 20));
+        assert_eq!(a.summary.validation.len(), 4);
+        assert_eq!(a.summary.validation[0].windows, ds.counts.val_windows);
+
+        let b = train(&ds, &cfg).unwrap();
+        assert_eq!(a.fkd, b.fkd, "same seed, same FKD weights");
+        assert_eq!(a.ikd, b.ikd, "same seed, same IKD weights");
+        let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg }).unwrap();
+        assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
+    }
+
+    #[test]
+    fn column_stats_of_a_constant_column_are_one() {
+        let (m, s) = column_stats(&[1.0, 5.0, 3.0, 5.0], 2);
+        assert_eq!(m, vec![2.0, 5.0]);
+        assert_eq!(s, vec![1.0, 1.0]);
+    }
+}
