@@ -1,0 +1,155 @@
+//! `fkd-train`: recordings → trained FKD and IKD weights and a training summary.
+
+use std::path::PathBuf;
+
+use clap::Parser;
+use fkd_learn::dataset::{Dataset, DatasetConfig};
+use fkd_learn::train::{train, TrainConfig, TrainSummary};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fkd-train",
+    version,
+    about = "Train the FKD (recurrent over 3 s) and the IKD baseline on recordings, with candle on the CPU",
+    long_about = "Reads recordings (fkd-record or fkd-collect-fast), resamples the valid state estimates and the \
+executed controls to tau = 0.05 s, cuts them into trajectories, splits those into training and validation, and \
+trains the FKD (80 -> hidden x layers -> 60, recurrent over 6 calls) and the IKD (120 -> ... -> 20) with the \
+same batches. Writes DIR/fkd_weights.json, DIR/ikd_weights.json (MlpWeights, the input of the ONNX export) and \
+DIR/summary.json (data, losses per epoch, throughput, validation errors at 0.5/1/2/3 s against the kinematic \
+bicycle, by speed band)."
+)]
+struct Args {
+    /// Recordings to train on (one or more).
+    #[arg(long, value_name = "FILE", num_args = 1.., required = true)]
+    data: Vec<PathBuf>,
+    /// Output directory (created if missing).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+    #[arg(long, default_value_t = 10)]
+    epochs: usize,
+    /// Seed of the split, the initialization and the batch order.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Width of each hidden layer.
+    #[arg(long, default_value_t = 256)]
+    hidden: usize,
+    /// Number of hidden layers.
+    #[arg(long, default_value_t = 6)]
+    layers: usize,
+    /// Adam's learning rate at the start ...
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// ... decayed along a cosine to this at the end (pass the same as --lr for a constant rate).
+    #[arg(long, default_value_t = 1e-5)]
+    lr_final: f64,
+    #[arg(long, default_value_t = 256)]
+    batch: usize,
+    /// Steps between the start times of two training windows.
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
+    /// Trajectories are cut into pieces of this many seconds before the train / validation split.
+    #[arg(long, value_name = "SECONDS", default_value_t = 30.0)]
+    segment_s: f64,
+    /// Share of the trajectory pieces used for validation.
+    #[arg(long, default_value_t = 0.2)]
+    val_fraction: f64,
+    /// No progress line on stderr.
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn main() {
+    // One thread unless told otherwise: on a 2-core machine candle's worker pool spins against the main
+    // thread on every small op, and training runs 16 times slower with 2 threads than with 1 (measured).
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
+    if let Err(e) = run(Args::parse()) {
+        eprintln!("fkd-train: error: {e}");
+        std::process::exit(1);
+    }
+}
+
+fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
+    let dcfg = DatasetConfig {
+        segment_s: a.segment_s,
+        stride: a.stride,
+        val_fraction: a.val_fraction,
+        seed: a.seed,
+        ..Default::default()
+    };
+    let tcfg = TrainConfig {
+        hidden: a.hidden,
+        layers: a.layers,
+        epochs: a.epochs,
+        lr: a.lr,
+        lr_final: a.lr_final,
+        batch: a.batch,
+        seed: a.seed,
+        progress: !a.quiet,
+    };
+    tcfg.validate()?;
+    let ds = Dataset::from_recordings(&a.data, dcfg)?;
+    let c = &ds.counts;
+    eprintln!(
+        "fkd-train: {} file(s): {} trajectories ({:.2} h) -> train {} trajectories, {} windows ({:.2} h); \
+         validation {} trajectories, {} windows ({:.2} h)",
+        c.files.len(),
+        c.trajectories_read,
+        c.hours_read,
+        c.train_trajectories,
+        c.train_windows,
+        c.train_hours,
+        c.val_trajectories,
+        c.val_windows,
+        c.val_hours
+    );
+    std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
+    let t = train(&ds, &tcfg)?;
+    let write = |name: &str, json: String| -> Result<(), String> {
+        let p = a.out.join(name);
+        std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))
+    };
+    write("fkd_weights.json", serde_json::to_string(&t.fkd)?)?;
+    write("ikd_weights.json", serde_json::to_string(&t.ikd)?)?;
+    write("summary.json", serde_json::to_string_pretty(&t.summary)?)?;
+    report(&t.summary);
+    eprintln!("fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json", a.out.display());
+    Ok(())
+}
+
+fn report(s: &TrainSummary) {
+    eprintln!(
+        "fkd-train: FKD {:.0} s ({:.0} samples/s), final loss train {:.5} / validation {:.5}; IKD {:.0} s, final \
+         loss {:.5} / {:.5}",
+        s.fkd.seconds,
+        s.fkd.samples_per_s,
+        s.fkd.final_train_loss,
+        s.fkd.final_val_loss,
+        s.ikd.seconds,
+        s.ikd.final_train_loss,
+        s.ikd.final_val_loss
+    );
+    eprintln!("validation, median position error [m] (heading [rad]), FKD vs kinematic bicycle:");
+    eprintln!("{:>12} {:>7}  {:>26}  {:>26}  {:>26}  {:>26}", "band", "windows", "0.5 s", "1 s", "2 s", "3 s");
+    for b in &s.validation {
+        let cell = |i: usize| {
+            format!(
+                "{:.3} ({:.3}) | {:.3} ({:.3})",
+                b.fkd[i].pos_median_m,
+                b.fkd[i].heading_median_rad,
+                b.bicycle[i].pos_median_m,
+                b.bicycle[i].heading_median_rad
+            )
+        };
+        eprintln!(
+            "{:>12} {:>7}  {:>26}  {:>26}  {:>26}  {:>26}",
+            b.band,
+            b.windows,
+            cell(0),
+            cell(1),
+            cell(2),
+            cell(3)
+        );
+    }
+}
