@@ -1,9 +1,11 @@
 //! Optim-FKD learning: the model contract (frame, tensor layout), the `ForwardModel` trait with the models
 //! that need no learning, and (growing) the dataset, recurrent training, ONNX export and inference.
 
+pub mod dataset;
 pub mod features;
 pub mod frame;
 pub mod mlp;
 pub mod model;
 pub mod onnx_export;
 pub mod onnx_model;
+pub mod train;
