@@ -70,6 +70,11 @@ pub fn check_rollout_shapes(
     Ok(batch)
 }
 
+/// Candidate `b`'s history: its own, or the one shared by all candidates.
+pub fn history_of(histories: &[[State; HISTORY]], b: usize) -> &[State; HISTORY] {
+    &histories[if histories.len() == 1 { 0 } else { b }]
+}
+
 /// The kinematic bicycle: the car does exactly the commanded `(v, omega)`, within the steering limit
 /// (`|omega| <= |v| * kappa_max`), integrated exactly along arcs. No slip, no lag, no speed dynamics: the
 /// model the paper's learned one is compared against.
@@ -117,7 +122,7 @@ impl ForwardModel for KinematicBicycle {
     ) -> Result<(), ModelError> {
         let batch = check_rollout_shapes(histories, controls, n, out)?;
         for b in 0..batch {
-            let mut s = histories[if histories.len() == 1 { 0 } else { b }][HISTORY - 1];
+            let mut s = history_of(histories, b)[HISTORY - 1];
             for i in 0..n {
                 s = self.step(&s, &controls[b * n + i]);
                 out[b * n + i] = s;
@@ -149,7 +154,7 @@ impl ForwardModel for ConstantVelocity {
     ) -> Result<(), ModelError> {
         let batch = check_rollout_shapes(histories, controls, n, out)?;
         for b in 0..batch {
-            let s0 = histories[if histories.len() == 1 { 0 } else { b }][HISTORY - 1];
+            let s0 = history_of(histories, b)[HISTORY - 1];
             let mut s = s0;
             let sub = 10;
             let h = self.tau_s / sub as f64;

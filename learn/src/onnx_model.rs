@@ -30,7 +30,7 @@ use prost::Message;
 
 use crate::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::MlpWeights;
-use crate::model::{check_rollout_shapes, ForwardModel, ModelError, CHUNK, HISTORY};
+use crate::model::{check_rollout_shapes, history_of, ForwardModel, ModelError, CHUNK, HISTORY};
 
 /// `layout` metadata of an FKD model: the tensor layout of [`crate::features`] (input `[B, 80]` = 10 past
 /// states then 10 controls, output `[B, 60]` = the next 10 states, all in the frame of the newest past state).
@@ -455,7 +455,7 @@ const _: () = assert!(HISTORY == CHUNK, "the recurrence feeds one chunk of predi
 impl Recurrence {
     fn start(&mut self, histories: &[[State; HISTORY]], batch: usize) {
         self.hist.clear();
-        self.hist.extend((0..batch).map(|b| histories[if histories.len() == 1 { 0 } else { b }]));
+        self.hist.extend((0..batch).map(|b| *history_of(histories, b)));
         self.origins.clear();
         self.origins.resize(batch, State::default());
     }
