@@ -853,7 +853,13 @@ pub fn speed_band(v: f64) -> usize {
 
 const BANDS: [&str; 4] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s"];
 
-/// FKD (open-loop recurrent rollouts) and kinematic-bicycle errors on every validation window, by band.
+/// FKD (open-loop recurrent rollouts of `mlp`, e.g. [`Mlp::from_weights`]) and kinematic-bicycle errors on
+/// every validation window of `ds`, by speed band.
+pub fn validation_errors(ds: &Dataset, mlp: &Mlp) -> Result<Vec<BandErrors>> {
+    evaluate(ds, mlp, &ValSet::new(ds, 1024))
+}
+
+/// [`validation_errors`] on materialized validation windows.
 fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
     let tau = ds.config.tau_s;
     let dev = Device::Cpu;
