@@ -144,6 +144,18 @@ pub struct Normalization {
     pub out_std: Vec<f32>,
 }
 
+impl Normalization {
+    /// The normalization stored in exported weights.
+    pub fn of(w: &MlpWeights) -> Self {
+        Self {
+            in_mean: w.in_mean.clone(),
+            in_std: w.in_std.clone(),
+            out_mean: w.out_mean.clone(),
+            out_std: w.out_std.clone(),
+        }
+    }
+}
+
 /// Mean and standard deviation of every column of row-major `rows` (`cols` wide); 1 for a constant column.
 pub fn column_stats(rows: &[f32], cols: usize) -> (Vec<f32>, Vec<f32>) {
     let n = (rows.len() / cols).max(1) as f64;
@@ -201,12 +213,7 @@ impl Mlp {
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        let norm = Normalization {
-            in_mean: w.in_mean.clone(),
-            in_std: w.in_std.clone(),
-            out_mean: w.out_mean.clone(),
-            out_std: w.out_std.clone(),
-        };
+        let norm = Normalization::of(w);
         Self::new(linears, &norm, dev)
     }
 
@@ -293,12 +300,7 @@ impl Trainable {
                 ))
             })
             .collect::<Result<Vec<_>>>()?;
-        let norm = Normalization {
-            in_mean: w.in_mean.clone(),
-            in_std: w.in_std.clone(),
-            out_mean: w.out_mean.clone(),
-            out_std: w.out_std.clone(),
-        };
+        let norm = Normalization::of(w);
         Ok(Self { params, norm, dev })
     }
 
