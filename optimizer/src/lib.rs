@@ -1,0 +1,101 @@
+//! Optim-FKD optimizer: the planners that turn the newest state history into a control plan.
+//!
+//! Every controller the system can run — the paper's optimizer over any [`ForwardModel`] (learned FKD,
+//! kinematic bicycle, simulator oracle), and the baselines (IKD, pure pursuit) — is a [`Planner`]: a pure core
+//! that is given the state history at τ and the time of its newest state, and fills a [`Plan`]. The process
+//! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
+
+pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
+
+use fkd_common::{Control, State, MAX_STEPS};
+
+/// What a planner says about its plan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[repr(u32)]
+pub enum PlanStatus {
+    /// A plan to follow.
+    #[default]
+    Ok = 0,
+    /// The solver stopped at its iteration limit; the plan is the best found.
+    MaxIterations = 1,
+    /// The task is done (the goal is reached, at rest): the plan holds the car still.
+    Done = 2,
+}
+
+/// A planner's output: controls from the origin state on, the states it expects them to produce, and the
+/// solver's statistics. Capacity is reserved once ([`Plan::new`]); planning reuses it (no allocation per cycle).
+#[derive(Debug, Clone)]
+pub struct Plan {
+    /// `controls[i]` applies over `[t_origin + i τ, t_origin + (i + 1) τ)`; at most [`MAX_STEPS`].
+    pub controls: Vec<Control>,
+    /// `predicted[i]`: the state expected at `t_origin + (i + 1) τ`, world frame (same length as `controls`).
+    pub predicted: Vec<State>,
+    pub cost: f64,
+    pub iterations: u32,
+    pub status: PlanStatus,
+}
+
+impl Plan {
+    pub fn new() -> Self {
+        Self {
+            controls: Vec::with_capacity(MAX_STEPS),
+            predicted: Vec::with_capacity(MAX_STEPS),
+            cost: 0.0,
+            iterations: 0,
+            status: PlanStatus::Ok,
+        }
+    }
+
+    pub fn clear(&mut self) {
+        self.controls.clear();
+        self.predicted.clear();
+        self.cost = 0.0;
+        self.iterations = 0;
+        self.status = PlanStatus::Ok;
+    }
+}
+
+impl Default for Plan {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum PlanError {
+    #[error("state history is not finite at index {index}: {state:?}")]
+    NonFiniteState { index: usize, state: State },
+    #[error(transparent)]
+    Model(#[from] ModelError),
+    #[error("the plan is not finite: {0}")]
+    NonFinitePlan(String),
+    #[error("{0}")]
+    Config(String),
+}
+
+/// A controller as the rest of the system sees it.
+pub trait Planner {
+    /// A short name for tables and logs ("optim-fkd", "ikd", "pure-pursuit", ...).
+    fn name(&self) -> &str;
+
+    /// The control step of the plans [s].
+    fn tau_s(&self) -> f64;
+
+    /// Plans from `history` (the last [`HISTORY`] states at τ, oldest first, world frame; the newest is the
+    /// origin state ξ, valid at `t_origin_ns`). Fills `out` (cleared first). On error `out` is unspecified and
+    /// must not be published.
+    fn plan(&mut self, history: &[State; HISTORY], t_origin_ns: u64, out: &mut Plan) -> Result<(), PlanError>;
+
+    /// Forgets warm starts and progress (a new run, or the car was moved).
+    fn reset(&mut self);
+}
+
+/// Checks a history before it reaches a model.
+pub fn check_history(history: &[State; HISTORY]) -> Result<(), PlanError> {
+    for (index, s) in history.iter().enumerate() {
+        if !s.to_array().iter().all(|v| v.is_finite()) {
+            return Err(PlanError::NonFiniteState { index, state: *s });
+        }
+    }
+    Ok(())
+}
