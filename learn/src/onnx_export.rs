@@ -451,3 +451,47 @@ mod tests {
         assert!(e.contains("/nonexistent-dir/m.onnx"), "{e}");
     }
 }
+
+/// The metadata that describes how a model was made, from a training summary (`summary.json` of
+/// `fkd-train`): `training_data`, `training_config`, `training_seconds`, `validation` (JSON values), for the
+/// FKD also its loss history's final values. Keys do not collide with the contract's.
+pub fn training_metadata(summary: &serde_json::Value, model: &str) -> Vec<(String, String)> {
+    let mut m = Vec::new();
+    let mut put = |k: &str, v: Option<&serde_json::Value>| {
+        if let Some(v) = v {
+            m.push((k.to_string(), v.to_string()));
+        }
+    };
+    put("training_data", summary.get("data"));
+    put("dataset_config", summary.get("dataset_config"));
+    put("training_config", summary.get("train_config"));
+    put("training_seconds", summary.get(model).and_then(|s| s.get("seconds")));
+    put("training_iterations", summary.get(model).and_then(|s| s.get("iterations")));
+    put("final_train_loss", summary.get(model).and_then(|s| s.get("final_train_loss")));
+    put("final_val_loss", summary.get(model).and_then(|s| s.get("final_val_loss")));
+    if model == "fkd" {
+        put("validation", summary.get("validation"));
+    } else {
+        put("validation_rmse_v", summary.get("ikd_val_rmse_v"));
+        put("validation_rmse_omega", summary.get("ikd_val_rmse_omega"));
+    }
+    m
+}
+
+/// Writes `dir/fkd.onnx` and `dir/ikd.onnx` from trained weights: the contract metadata of each plus
+/// [`training_metadata`] of `summary`. Returns the two paths.
+pub fn export_trained(
+    dir: &Path,
+    fkd: &MlpWeights,
+    ikd: &MlpWeights,
+    summary: &serde_json::Value,
+) -> Result<(std::path::PathBuf, std::path::PathBuf), ExportError> {
+    let out = (dir.join("fkd.onnx"), dir.join("ikd.onnx"));
+    let mut meta = crate::onnx_model::fkd_metadata();
+    meta.extend(training_metadata(summary, "fkd"));
+    write_onnx(&out.0, fkd, &meta)?;
+    let mut meta = crate::onnx_model::ikd_metadata();
+    meta.extend(training_metadata(summary, "ikd"));
+    write_onnx(&out.1, ikd, &meta)?;
+    Ok(out)
+}

@@ -4,6 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
+use fkd_learn::onnx_export::export_trained;
 use fkd_learn::train::{train, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]
@@ -16,7 +17,8 @@ executed controls to tau = 0.05 s, cuts them into trajectories, splits those int
 trains the FKD (80 -> hidden x layers -> 60, recurrent over 6 calls) and the IKD (120 -> ... -> 20) with the \
 same batches. Writes DIR/fkd_weights.json, DIR/ikd_weights.json (MlpWeights, the input of the ONNX export) and \
 DIR/summary.json (data, losses per epoch, throughput, validation errors at 0.5/1/2/3 s against the kinematic \
-bicycle, by speed band)."
+bicycle, by speed band), and the exported models DIR/fkd.onnx and DIR/ikd.onnx (normalization inside the graph, \
+the contract and the training summary as metadata; `fkd-export --dir DIR` rewrites them from the JSON files)."
 )]
 struct Args {
     /// Recordings to train on (one or more).
@@ -113,8 +115,14 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     write("fkd_weights.json", serde_json::to_string(&t.fkd)?)?;
     write("ikd_weights.json", serde_json::to_string(&t.ikd)?)?;
     write("summary.json", serde_json::to_string_pretty(&t.summary)?)?;
+    let (f, i) = export_trained(&a.out, &t.fkd, &t.ikd, &serde_json::to_value(&t.summary)?)?;
     report(&t.summary);
-    eprintln!("fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json", a.out.display());
+    eprintln!(
+        "fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json, {} and {}",
+        a.out.display(),
+        f.display(),
+        i.display()
+    );
     Ok(())
 }
 
