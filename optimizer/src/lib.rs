@@ -5,6 +5,8 @@
 //! that is given the state history at τ and the time of its newest state, and fills a [`Plan`]. The process
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
+pub mod history;
+
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
 
 use fkd_common::{Control, State, MAX_STEPS};

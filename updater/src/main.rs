@@ -1,0 +1,77 @@
+//! `fkd-updater`: control plans in, the executor's control queue out (event-driven on plans).
+
+use std::sync::atomic::Ordering;
+
+use clap::Parser;
+use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
+use fkd_common::clock::{Clock, MonotonicClock};
+use fkd_common::ipc::{self, Pub, Sub};
+use fkd_common::{ControlPlan, ControlQueue};
+use fkd_updater::{UpdaterConfig, UpdaterCore};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "fkd-updater",
+    version,
+    about = "Updater: <prefix>/plan -> <prefix>/queue (drops the first gamma + epsilon of each plan, absolute slot times)",
+    long_about = "Updater. For every control plan on <prefix>/plan, computes gamma = now - t(xi) (xi: the state the plan \
+started from, at its measurement time), drops the controls that are already over (gamma + epsilon, [updater] \
+epsilon_s) and publishes the rest on <prefix>/queue with absolute slot times, replacing the executor's queue. \
+Plans that are too old, malformed, non-finite or out of order are dropped, counted and logged: the executor runs \
+out its queue and brakes."
+)]
+struct Args {
+    #[command(flatten)]
+    sys: SystemArgs,
+}
+
+fn main() {
+    exit_on_error("fkd-updater", run(Args::parse()));
+}
+
+fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
+    let (cfg, prefix) = args.sys.load()?;
+    let up_cfg: UpdaterConfig = cfg.section("updater")?;
+    up_cfg.validate()?;
+
+    let stop = shutdown_flag()?;
+    let node = ipc::node("fkd-updater", &prefix)?;
+    let plans: Sub<ControlPlan> = Sub::new(&node, &prefix, &ipc::PLAN)?;
+    let queue_pub: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE)?;
+    let mut core = UpdaterCore::new(&up_cfg);
+    let clock = MonotonicClock;
+    eprintln!("fkd-updater: {} -> {} (epsilon {} ms)", plans.service(), queue_pub.service(), up_cfg.epsilon_s * 1e3);
+
+    let mut errors = 0u64;
+    let mut report = |e: &dyn std::fmt::Display| {
+        errors += 1;
+        if errors.is_power_of_two() {
+            eprintln!("fkd-updater: warning: {e} ({errors} so far)");
+        }
+    };
+    // Polling at 0.5 ms: at most 0.5 ms added to the plan -> queue hop.
+    let poll_ns = 500_000;
+    while !stop.load(Ordering::Relaxed) {
+        loop {
+            match plans.recv() {
+                Ok(Some(p)) => match core.on_plan(&p, clock.now_ns()) {
+                    Ok(q) => {
+                        if let Err(e) = queue_pub.send(&q) {
+                            report(&e);
+                        }
+                    }
+                    Err(d) => report(&d),
+                },
+                Ok(None) => break,
+                Err(e) => {
+                    report(&e);
+                    break;
+                }
+            }
+        }
+        clock.sleep_until(clock.now_ns() + poll_ns);
+    }
+    let s = core.stats();
+    eprintln!("fkd-updater: stopped: {} plans forwarded, {} dropped", s.forwarded, s.dropped);
+    Ok(())
+}
