@@ -25,7 +25,7 @@ use fkd_common::record::{Reader, Record, RecordError};
 use fkd_common::{actuation_mode, estimate_flags, Control, State};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::model::{CHUNK, HISTORY};
 
@@ -36,7 +36,7 @@ pub const HORIZON: usize = CHUNKS * CHUNK;
 /// States a trajectory needs for one window: the history and the horizon after it.
 pub const WINDOW_STATES: usize = HISTORY + HORIZON;
 
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DatasetConfig {
     /// Control step [s].
     pub tau_s: f64,

@@ -2,6 +2,7 @@
 //! that need no learning, and (growing) the dataset, recurrent training, ONNX export and inference.
 
 pub mod dataset;
+pub mod evaluate;
 pub mod features;
 pub mod frame;
 pub mod mlp;

@@ -794,11 +794,11 @@ fn ikd_rmse(mlp: &Mlp, val: &ValSet, dev: &Device) -> Result<(f64, f64)> {
 /// Horizons of the validation errors [s].
 pub const EVAL_HORIZONS_S: [f64; 4] = [0.5, 1.0, 2.0, 3.0];
 
-fn wrap(a: f64) -> f64 {
+pub(crate) fn wrap(a: f64) -> f64 {
     a.sin().atan2(a.cos())
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
+pub(crate) fn percentile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }
@@ -807,7 +807,7 @@ fn percentile(v: &mut [f64], q: f64) -> f64 {
     v[i]
 }
 
-fn horizon_errors(pos: &[Vec<f64>], head: &[Vec<f64>]) -> Vec<HorizonError> {
+pub(crate) fn horizon_errors(pos: &[Vec<f64>], head: &[Vec<f64>]) -> Vec<HorizonError> {
     EVAL_HORIZONS_S
         .iter()
         .enumerate()
@@ -853,7 +853,8 @@ pub fn speed_band(v: f64) -> usize {
     }
 }
 
-const BANDS: [&str; 4] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s"];
+/// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3.
+pub const BANDS: [&str; 4] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s"];
 
 /// FKD (open-loop recurrent rollouts of `mlp`, e.g. [`Mlp::from_weights`]) and kinematic-bicycle errors on
 /// every validation window of `ds`, by speed band.

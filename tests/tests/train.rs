@@ -1,10 +1,18 @@
-//! fkd-train on a fast collection: a tiny model trains, lowers its loss, is reproducible, and writes what the
-//! ONNX export reads; and its errors name what is wrong.
+//! fkd-train on a fast collection: a tiny model trains, lowers its loss, is reproducible, writes ONNX models
+//! that pass the ONNX checker and compute what candle computes on the validation windows, and fkd-evaluate
+//! reads them; and its errors name what is wrong.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use candle_core::{Device, Tensor};
 use fkd_e2e::{bin, temp_path};
+use fkd_learn::dataset::{Dataset, DatasetConfig};
+use fkd_learn::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use fkd_learn::mlp::MlpWeights;
+use fkd_learn::model::CHUNK;
+use fkd_learn::onnx_model::{OnnxFkd, OnnxIkd};
+use fkd_learn::train::Mlp;
 
 fn train(data: &[&Path], out: &Path, extra: &[&str]) -> Output {
     let mut c = Command::new(bin("fkd-train"));
@@ -61,10 +69,89 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     let h = v[0]["fkd"].as_array().unwrap();
     assert_eq!(h.iter().map(|h| h["horizon_s"].as_f64().unwrap()).collect::<Vec<_>>(), [0.5, 1.0, 2.0, 3.0]);
     assert!(h.iter().all(|h| h["pos_median_m"].as_f64().unwrap().is_finite()));
+
+    exported_models_match_candle_on_the_validation_windows(&rec, &a);
     for p in [&rec, &a, &b] {
         let _ = std::fs::remove_dir_all(p);
         let _ = std::fs::remove_file(p);
     }
+}
+
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The files fkd-train exported from its own training run: the ONNX checker passes them, ort computes what
+/// candle computes (max abs difference <= 1e-4) on every validation window's FKD and IKD input, and
+/// fkd-evaluate evaluates them.
+fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path) {
+    let python = repo_root().join(".venv/bin/python3");
+    assert!(python.is_file(), "this test needs {} with `onnx`: run scripts/setup", python.display());
+    for (m, layout) in [("fkd.onnx", "optim-fkd/fkd-v1"), ("ikd.onnx", "optim-fkd/ikd-v1")] {
+        let o =
+            Command::new(&python).arg(repo_root().join("learn/tests/onnx_check.py")).arg(dir.join(m)).output().unwrap();
+        let so = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "onnx checker on {m}: {so}{}", stderr(&o));
+        assert!(so.contains(&format!("layout={layout}")) && so.contains("training_seconds="), "{so}");
+    }
+
+    let weights =
+        |f: &str| -> MlpWeights { serde_json::from_str(&std::fs::read_to_string(dir.join(f)).unwrap()).unwrap() };
+    let dev = Device::Cpu;
+    let (fkd_c, ikd_c) = (
+        Mlp::from_weights(&weights("fkd_weights.json"), &dev).unwrap(),
+        Mlp::from_weights(&weights("ikd_weights.json"), &dev).unwrap(),
+    );
+    let mut fkd = OnnxFkd::load(dir.join("fkd.onnx")).unwrap();
+    let mut ikd = OnnxIkd::load(dir.join("ikd.onnx")).unwrap();
+    // The split fkd-train used (the same flags as `tiny`).
+    let ds = Dataset::from_recordings(&[rec.to_path_buf()], DatasetConfig { segment_s: 15.0, ..Default::default() })
+        .unwrap();
+    let n = ds.val_windows.len();
+    assert!(n > 100, "{n} validation windows");
+    let (mut xf, mut xi) = (vec![0f32; n * FKD_IN], vec![0f32; n * IKD_IN]);
+    for i in 0..n {
+        let w = ds.val_window(i);
+        features::fkd_input(&w.history, &w.controls[..CHUNK], &mut xf[i * FKD_IN..(i + 1) * FKD_IN]);
+        features::ikd_input(&w.history, &w.future[..CHUNK], &mut xi[i * IKD_IN..(i + 1) * IKD_IN]);
+    }
+    let candle = |mlp: &Mlp, x: &[f32], width: usize| -> Vec<f32> {
+        let t = Tensor::from_slice(x, (x.len() / width, width), &dev).unwrap();
+        mlp.predict(&t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let (yf, yi) = (candle(&fkd_c, &xf, FKD_IN), candle(&ikd_c, &xi, IKD_IN));
+    let of = fkd.forward_rows(&xf).unwrap().to_vec();
+    let oi = ikd.forward_rows(&xi).unwrap().to_vec();
+    assert_eq!((of.len(), oi.len()), (n * FKD_OUT, n * IKD_OUT));
+    let (df, di) = (max_diff(&of, &yf), max_diff(&oi, &yi));
+    println!(
+        "{n} validation windows: max |ort - candle| FKD {df:e}, IKD {di:e}; first outputs ort {:?} candle {:?}",
+        &of[..3],
+        &yf[..3]
+    );
+    assert!(df <= 1e-4 && di <= 1e-4, "ort vs candle: FKD {df}, IKD {di}");
+    assert!(yf.iter().any(|v| v.abs() > 1e-3), "a model that outputs zeros proves nothing");
+
+    let eval = dir.join("eval");
+    let o = Command::new(bin("fkd-evaluate"))
+        .arg("--model")
+        .arg(dir.join("fkd.onnx"))
+        .arg("--data")
+        .arg(rec)
+        .arg("--out")
+        .arg(&eval)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(eval.join("evaluation.json")).unwrap()).unwrap();
+    assert_eq!(e["validation_windows"].as_u64(), Some(n as u64), "fkd-evaluate used the training split");
+    let models: Vec<&str> =
+        e["bands"][0]["models"].as_array().unwrap().iter().map(|m| m["model"].as_str().unwrap()).collect();
+    assert_eq!(models.len(), 3);
+    assert!(models.contains(&"kinematic bicycle") && models.contains(&"constant velocity"), "{models:?}");
+    assert!(std::fs::read_to_string(eval.join("evaluation.md")).unwrap().contains("| all |"));
 }
 
 #[test]
