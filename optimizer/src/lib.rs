@@ -5,7 +5,10 @@
 //! that is given the state history at τ and the time of its newest state, and fills a [`Plan`]. The process
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
+pub mod baselines;
 pub mod history;
+pub mod plan_message;
+pub mod reference;
 
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
 
