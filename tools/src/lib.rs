@@ -1,7 +1,9 @@
 //! Optim-FKD tools: teleoperation (`fkd-teleop`), recording (`fkd-record`), the latency monitor
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
+pub mod closed_loop;
 pub mod export;
 pub mod lockstep;
+pub mod metrics;
 pub mod monitor;
 pub mod teleop;

@@ -3,11 +3,12 @@
 
 use std::process::Command;
 
-const TOOLS: [&str; 4] = [
+const TOOLS: [&str; 5] = [
     env!("CARGO_BIN_EXE_fkd-teleop"),
     env!("CARGO_BIN_EXE_fkd-record"),
     env!("CARGO_BIN_EXE_fkd-monitor"),
     env!("CARGO_BIN_EXE_fkd-collect-fast"),
+    env!("CARGO_BIN_EXE_fkd-lockstep"),
 ];
 
 #[test]
@@ -38,6 +39,18 @@ fn bad_inputs_are_named() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--minutes"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-lockstep"))
+        .args(["--controller", "pure-pursuit", "--path", "/nonexistent.csv", "--speed", "1", "--out", "/tmp/x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/nonexistent.csv"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-lockstep"))
+        .args(["--controller", "pure-pursuit", "--path", "p.csv", "--speed", "-1", "--out", "/tmp/x"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--speed"), "{err}");
     let out = Command::new(env!("CARGO_BIN_EXE_fkd-record"))
         .args(["export", "/nonexistent.fkdlog", "--out", "/tmp/x"])
         .output()

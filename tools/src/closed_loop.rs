@@ -1,0 +1,138 @@
+//! Closed-loop runs: a controller follows a path in the planner lockstep for a number of laps, and the run's
+//! lap metrics. What `fkd-lockstep` and the closed-loop tests run; the experiment harness reuses it.
+
+use std::path::{Path as FsPath, PathBuf};
+
+use fkd_common::config::{Calibration, ConfigFile};
+use fkd_common::geometry::{Localizer, Path};
+use fkd_executor::core::ExecutorConfig;
+use fkd_optimizer::baselines::{ControlLimits, IkdConfig, IkdFollower, PurePursuit, PurePursuitConfig};
+use fkd_optimizer::Planner;
+
+use crate::lockstep::{start_on_path, Lockstep, LockstepError, LockstepStats, Trace};
+use crate::metrics::{lap_metrics, Pose, RunMetrics};
+
+/// The controllers `fkd-lockstep` can run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Controller {
+    PurePursuit,
+    /// The IKD follower with this model file.
+    Ikd(PathBuf),
+}
+
+impl Controller {
+    pub fn name(&self) -> &'static str {
+        match self {
+            Controller::PurePursuit => "pure-pursuit",
+            Controller::Ikd(_) => "ikd",
+        }
+    }
+}
+
+/// The control limits of the configured executor and calibration.
+pub fn limits(cfg: &ConfigFile) -> Result<ControlLimits, LockstepError> {
+    let ex: ExecutorConfig = cfg.section("executor")?;
+    let cal: Calibration = cfg.section("calibration")?;
+    Ok(ControlLimits::new(&ex, &cal))
+}
+
+fn plan_err(e: fkd_optimizer::PlanError) -> LockstepError {
+    LockstepError::Param(e.to_string())
+}
+
+/// The planner for `controller` following `path` at `speed_mps`, from `[pure_pursuit]` / `[ikd]`.
+pub fn build_planner(
+    cfg: &ConfigFile,
+    controller: &Controller,
+    path: &Path,
+    speed_mps: f64,
+) -> Result<Box<dyn Planner>, LockstepError> {
+    let lim = limits(cfg)?;
+    let ex: ExecutorConfig = cfg.section("executor")?;
+    let tau = 1.0 / ex.rate_hz;
+    Ok(match controller {
+        Controller::PurePursuit => {
+            let pc: PurePursuitConfig = cfg.section("pure_pursuit")?;
+            Box::new(PurePursuit::new(path.clone(), speed_mps, pc, lim, tau).map_err(plan_err)?)
+        }
+        Controller::Ikd(model) => {
+            let ic: IkdConfig = cfg.section("ikd")?;
+            Box::new(IkdFollower::load(model, path.clone(), speed_mps, ic, lim).map_err(plan_err)?)
+        }
+    })
+}
+
+/// A finished closed-loop run.
+pub struct LapRun {
+    pub trace: Trace,
+    pub metrics: RunMetrics,
+    pub stats: LockstepStats,
+    /// The driver's last planner error, if any.
+    pub last_error: Option<String>,
+}
+
+/// Runs `planner` on `path` from the path's start (`[sim] initial_*` are set to it) until `laps` laps are
+/// driven or `max_s` seconds of simulated time have passed, and measures the laps.
+pub fn run_laps(
+    cfg: &ConfigFile,
+    planner: Box<dyn Planner>,
+    path: &Path,
+    laps: usize,
+    max_s: f64,
+) -> Result<LapRun, LockstepError> {
+    let mut cfg = cfg.clone();
+    start_on_path(&mut cfg, path)?;
+    let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner)?;
+    let mut trace = Trace::default();
+    let goal = if path.closed { laps as f64 * path.length } else { path.s[path.len() - 1] - 0.05 };
+    let mut loc = Localizer::new(1.0, 2.0);
+    let (mut seen, mut p0) = (0, None);
+    let mut t = 0.0;
+    while t < max_s {
+        sys.run(0.25, &mut trace)?;
+        t += 0.25;
+        let mut progress = 0.0;
+        for g in &trace.truth[seen..] {
+            let l = loc.locate(path, g.state.x, g.state.y, g.state.theta);
+            progress = l.progress - *p0.get_or_insert(l.progress);
+        }
+        seen = trace.truth.len();
+        if progress >= goal + 0.05 {
+            break;
+        }
+    }
+    let poses: Vec<Pose> = trace.truth.iter().map(Pose::from).collect();
+    let metrics = lap_metrics(path, &poses, 1.0, Localizer::new(1.0, 2.0));
+    let last_error = match sys.driver() {
+        crate::lockstep::Driver::Planner(d) => d.last_error().map(str::to_string),
+        _ => None,
+    };
+    Ok(LapRun { trace, metrics, stats: sys.stats(), last_error })
+}
+
+/// Reads a path file at the evaluation step (0.05 m).
+pub fn load_path(file: &FsPath) -> Result<Path, LockstepError> {
+    Path::from_csv(file, 0.05).map_err(|e| LockstepError::Param(e.to_string()))
+}
+
+/// The truth trace as CSV: `t_s,x,y,theta,vx,vy,omega,steer,erpm` (time from the trace's start).
+pub fn truth_csv(trace: &Trace) -> String {
+    let mut s = String::from("t_s,x,y,theta,vx,vy,omega,steer,erpm\n");
+    let t0 = trace.truth.first().map_or(0, |g| g.t_ns);
+    for g in &trace.truth {
+        let st = &g.state;
+        s.push_str(&format!(
+            "{:.3},{:.5},{:.5},{:.5},{:.4},{:.4},{:.4},{:.4},{:.0}\n",
+            (g.t_ns - t0) as f64 * 1e-9,
+            st.x,
+            st.y,
+            st.theta,
+            st.vx,
+            st.vy,
+            st.omega,
+            g.steer,
+            g.erpm
+        ));
+    }
+    s
+}
