@@ -603,3 +603,26 @@ pub fn start_on_path(cfg: &mut ConfigFile, path: &Path) -> Result<(), LockstepEr
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn lockstep_config_errors_name_the_key() {
+        let ok: LockstepConfig = ConfigFile::builtin().section("lockstep").unwrap();
+        ok.validate().unwrap();
+        assert_eq!(ok.latency, LatencyMode::Fixed);
+        let e = LockstepConfig { latency_s: -0.1, ..ok }.validate().unwrap_err().to_string();
+        assert!(e.contains("lockstep.latency_s"), "{e}");
+        let e = LockstepConfig { latency_s: 0.0, min_replan_period_s: 0.0, ..ok }.validate().unwrap_err().to_string();
+        assert!(e.contains("lockstep.latency_s"), "{e}");
+        assert!(LockstepConfig { latency: LatencyMode::Measured, latency_s: 0.0, ..ok }.validate().is_ok());
+        let e = LockstepConfig { history_max_gap_s: 0.0, ..ok }.validate().unwrap_err().to_string();
+        assert!(e.contains("lockstep.history_max_gap_s"), "{e}");
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str("[lockstep]\nlatency = \"sometimes\"\n", "bad.toml").unwrap();
+        let e = cfg.section::<LockstepConfig>("lockstep").unwrap_err().to_string();
+        assert!(e.contains("lockstep.latency") && e.contains("bad.toml"), "{e}");
+    }
+}
