@@ -388,8 +388,8 @@ impl PlannerDriver {
 
 /// The control source of a lockstep run.
 pub enum Driver {
-    Teleop(TeleopDriver),
-    Planner(PlannerDriver),
+    Teleop(Box<TeleopDriver>),
+    Planner(Box<PlannerDriver>),
 }
 
 impl Driver {
@@ -397,13 +397,13 @@ impl Driver {
     pub fn teleop(cfg: &ConfigFile, tau_ns: u64) -> Result<Self, LockstepError> {
         let cal: Calibration = cfg.section("calibration")?;
         let tel: TeleopConfig = cfg.section("teleop")?;
-        Ok(Driver::Teleop(TeleopDriver {
+        Ok(Driver::Teleop(Box::new(TeleopDriver {
             policy: RandomPolicy::new(tel.random, &cal),
             slots: ((tel.horizon_s / (tau_ns as f64 * 1e-9)).round() as usize).max(1),
             max_state_age_ns: s_to_ns(tel.max_state_age_s),
             latest: None,
             seq: 0,
-        }))
+        })))
     }
 
     /// `planner` behind the updater, from `[lockstep]`, `[updater]` and `[sim] sensor_hz`.
@@ -417,7 +417,7 @@ impl Driver {
             return Err(LockstepError::Param(format!("planner {}: tau {tau} s is not positive", planner.name())));
         }
         let sim = SimParams::from_config(cfg)?;
-        Ok(Driver::Planner(PlannerDriver::new(planner, lc, &up, sim.sensor_hz)))
+        Ok(Driver::Planner(Box::new(PlannerDriver::new(planner, lc, &up, sim.sensor_hz))))
     }
 }
 

@@ -158,7 +158,7 @@ fn the_ikd_follower_plans_through_the_lockstep() {
         // The shipped model: a lap of the rounded rectangle at 2 m/s.
         let planner = build_planner(&cfg, &Controller::Ikd(model.clone()), &path, 2.0).unwrap();
         let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
-        eprintln!("{} with {}: {:?}", "ikd", model.display(), run.metrics);
+        eprintln!("ikd with {}: {:?}", model.display(), run.metrics);
         assert_eq!(run.metrics.laps.len(), 1);
         assert!(!run.metrics.failed);
         return;
