@@ -10,8 +10,26 @@ fn wrap(a: f64) -> f64 {
     (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
 }
 
+/// The path's speed at arc length `s` (linearly interpolated; laps wrap on a closed path), when the path has a
+/// speed column.
+pub fn path_speed_at(path: &Path, s: f64) -> Option<f64> {
+    let v = path.speed.as_ref()?;
+    let m = v.len();
+    if m == 0 {
+        return None;
+    }
+    let s = if path.closed { s.rem_euclid(path.length) } else { s.clamp(0.0, path.s[m - 1]) };
+    let f = s / path.step;
+    let i = (f.floor() as usize).min(m - 1);
+    let j = if path.closed { (i + 1) % m } else { (i + 1).min(m - 1) };
+    let t = (f - i as f64).clamp(0.0, 1.0);
+    Some(v[i] + t * (v[j] - v[i]))
+}
+
 /// Fills `out` with the desired states at `t_origin + (i + 1) τ`, `i = 0..out.len()`: on the path at arc length
 /// `located.progress + v τ (i + 1)`, heading along the tangent, `vx = v`, `vy = 0`, `ω = v · curvature`.
+/// When the path has a speed column (a racing line with its speed profile), `v` is the path's speed where the
+/// reference is (integrated step by step: `s ← s + v(s) τ`) and the argument `v` is ignored.
 ///
 /// Headings are continuous and start from the branch of `theta_near` (the origin state's heading, which in the
 /// state estimates counts whole turns), so `to_local` against the origin gives small relative headings.
@@ -21,9 +39,16 @@ pub fn reference_states(path: &Path, located: &Located, theta_near: f64, v: f64,
     let v = v.max(0.0);
     let end = if path.is_empty() { 0.0 } else { path.s[path.len() - 1] };
     let mut prev_h: Option<(f64, f64)> = None; // (path heading, continuous heading)
+    let mut s_profile = located.progress;
     for (i, slot) in out.iter_mut().enumerate() {
-        let mut s = located.progress + v * tau_s * (i + 1) as f64;
-        let mut speed = v;
+        let (mut s, mut speed) = match path_speed_at(path, s_profile) {
+            Some(vp) => {
+                let vp = vp.max(0.0);
+                s_profile += vp * tau_s;
+                (s_profile, path_speed_at(path, s_profile).unwrap_or(vp).max(0.0))
+            }
+            None => (located.progress + v * tau_s * (i + 1) as f64, v),
+        };
         if !path.closed && s >= end {
             s = end;
             speed = 0.0;
@@ -76,5 +101,22 @@ mod tests {
         reference_states(&path, &located, 0.0, 1.0, 0.05, &mut out);
         assert!((out[0].x - 1.85).abs() < 1e-6 && out[0].vx == 1.0);
         assert!((out[9].x - 2.0).abs() < 1e-9 && out[9].vx == 0.0);
+    }
+
+    #[test]
+    fn a_speed_column_sets_the_reference_speed() {
+        // 2 m straight line, speed 1 m/s over the first metre, 2 m/s after.
+        let text: String =
+            (0..=20).map(|i| format!("{},0,{}\n", i as f64 * 0.1, if i <= 10 { 1.0 } else { 2.0 })).collect();
+        let path = Path::parse(&text, "profile", 0.05).unwrap();
+        let mut loc = Localizer::new(1.0, 2.0);
+        let located = loc.locate(&path, 0.0, 0.0, 0.0);
+        let mut out = [State::default(); 14];
+        reference_states(&path, &located, 0.0, 5.0, 0.1, &mut out);
+        assert!((out[0].x - 0.1).abs() < 1e-9 && (out[0].vx - 1.0).abs() < 1e-9, "{:?}", out[0]);
+        // Past 1.1 m the steps grow to 0.2 m.
+        assert!((out[9].x - 1.0).abs() < 1e-9, "{:?}", out[9]);
+        assert!(out[13].x > 1.6 && out[13].vx == 2.0, "{:?}", out[13]);
+        assert!((out[13].x - out[12].x - 0.2).abs() < 1e-9);
     }
 }

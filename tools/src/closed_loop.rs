@@ -4,7 +4,7 @@
 use std::path::{Path as FsPath, PathBuf};
 
 use fkd_common::config::{Calibration, ConfigFile};
-use fkd_common::geometry::{Localizer, Path};
+use fkd_common::geometry::{distance_to_polyline, Localizer, Path};
 use fkd_executor::core::ExecutorConfig;
 use fkd_optimizer::baselines::{ControlLimits, IkdConfig, IkdFollower, PurePursuit, PurePursuitConfig};
 use fkd_optimizer::Planner;
@@ -12,12 +12,18 @@ use fkd_optimizer::Planner;
 use crate::lockstep::{start_on_path, Lockstep, LockstepError, LockstepStats, Trace};
 use crate::metrics::{lap_metrics, Pose, RunMetrics};
 
-/// The controllers `fkd-lockstep` can run.
+/// The controllers `fkd-lockstep` and `fkd-eval` can run.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Controller {
     PurePursuit,
     /// The IKD follower with this model file.
     Ikd(PathBuf),
+    /// The paper's optimizer (Optim-FKD) over the learned FKD in this ONNX file.
+    OptimFkd(PathBuf),
+    /// The same optimizer over the kinematic bicycle (the ablation).
+    OptimBicycle,
+    /// The same optimizer over the simulator's own dynamics (the oracle).
+    OptimOracle,
 }
 
 impl Controller {
@@ -25,7 +31,31 @@ impl Controller {
         match self {
             Controller::PurePursuit => "pure-pursuit",
             Controller::Ikd(_) => "ikd",
+            Controller::OptimFkd(_) => "optim-fkd",
+            Controller::OptimBicycle => "optim-bicycle",
+            Controller::OptimOracle => "optim-oracle",
         }
+    }
+
+    /// The controller called `name` ([`Controller::name`]), with the FKD / IKD model files it may need.
+    pub fn parse(name: &str, fkd_model: &FsPath, ikd_model: &FsPath) -> Result<Self, String> {
+        Ok(match name {
+            "pure-pursuit" => Controller::PurePursuit,
+            "ikd" => Controller::Ikd(ikd_model.to_path_buf()),
+            "optim-fkd" => Controller::OptimFkd(fkd_model.to_path_buf()),
+            "optim-bicycle" => Controller::OptimBicycle,
+            "optim-oracle" => Controller::OptimOracle,
+            _ => {
+                return Err(format!(
+                    "unknown controller `{name}`; expected optim-fkd, ikd, pure-pursuit, optim-bicycle or optim-oracle"
+                ))
+            }
+        })
+    }
+
+    /// Whether this is the paper's optimizer over some model.
+    pub fn is_optimizer(&self) -> bool {
+        matches!(self, Controller::OptimFkd(_) | Controller::OptimBicycle | Controller::OptimOracle)
     }
 }
 
@@ -59,6 +89,9 @@ pub fn build_planner(
             let ic: IkdConfig = cfg.section("ikd")?;
             Box::new(IkdFollower::load(model, path.clone(), speed_mps, ic, lim).map_err(plan_err)?)
         }
+        Controller::OptimFkd(_) | Controller::OptimBicycle | Controller::OptimOracle => {
+            crate::optim::path_follower(cfg, controller, path, speed_mps)?
+        }
     })
 }
 
@@ -69,10 +102,15 @@ pub struct LapRun {
     pub stats: LockstepStats,
     /// The driver's last planner error, if any.
     pub last_error: Option<String>,
+    /// The wall-clock time of every solve [s].
+    pub solve_times_s: Vec<f64>,
+    /// The run stopped early because the car left the path by more than 1 m.
+    pub aborted: bool,
 }
 
 /// Runs `planner` on `path` from the path's start (`[sim] initial_*` are set to it) until `laps` laps are
-/// driven or `max_s` seconds of simulated time have passed, and measures the laps.
+/// driven, `max_s` seconds of simulated time have passed, or the car is more than 1 m from the path (a failed
+/// run: it stops there, `aborted`), and measures the laps.
 pub fn run_laps(
     cfg: &ConfigFile,
     planner: Box<dyn Planner>,
@@ -87,14 +125,17 @@ pub fn run_laps(
     let goal = if path.closed { laps as f64 * path.length } else { path.s[path.len() - 1] - 0.05 };
     let mut loc = Localizer::new(1.0, 2.0);
     let (mut seen, mut p0) = (0, None);
+    let pts = path.points();
     let mut t = 0.0;
-    while t < max_s {
+    let mut aborted = false;
+    while t < max_s && !aborted {
         sys.run(0.25, &mut trace)?;
         t += 0.25;
         let mut progress = 0.0;
         for g in &trace.truth[seen..] {
             let l = loc.locate(path, g.state.x, g.state.y, g.state.theta);
             progress = l.progress - *p0.get_or_insert(l.progress);
+            aborted |= distance_to_polyline((g.state.x, g.state.y), &pts, path.closed) > FAIL_DISTANCE_M;
         }
         seen = trace.truth.len();
         if progress >= goal + 0.05 {
@@ -102,12 +143,20 @@ pub fn run_laps(
         }
     }
     let poses: Vec<Pose> = trace.truth.iter().map(Pose::from).collect();
-    let metrics = lap_metrics(path, &poses, 1.0, Localizer::new(1.0, 2.0));
-    let last_error = match sys.driver() {
-        crate::lockstep::Driver::Planner(d) => d.last_error().map(str::to_string),
-        _ => None,
-    };
-    Ok(LapRun { trace, metrics, stats: sys.stats(), last_error })
+    let metrics = lap_metrics(path, &poses, FAIL_DISTANCE_M, Localizer::new(1.0, 2.0));
+    let (last_error, solve_times_s) = planner_outcome(&sys);
+    Ok(LapRun { trace, metrics, stats: sys.stats(), last_error, solve_times_s, aborted })
+}
+
+/// A run that leaves the path by more than this has failed [m].
+pub const FAIL_DISTANCE_M: f64 = 1.0;
+
+/// The planner driver's last error and solve times.
+pub fn planner_outcome(sys: &Lockstep) -> (Option<String>, Vec<f64>) {
+    match sys.driver() {
+        crate::lockstep::Driver::Planner(d) => (d.last_error().map(str::to_string), d.solve_times_s().to_vec()),
+        _ => (None, Vec::new()),
+    }
 }
 
 /// Reads a path file at the evaluation step (0.05 m).

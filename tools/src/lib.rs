@@ -2,8 +2,10 @@
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
 pub mod closed_loop;
+pub mod eval;
 pub mod export;
 pub mod lockstep;
 pub mod metrics;
 pub mod monitor;
+pub mod optim;
 pub mod teleop;

@@ -284,6 +284,8 @@ pub struct PlannerDriver {
     seq: u64,
     stats: PlannerStats,
     last_error: Option<String>,
+    /// Wall-clock time of every solve [s] (the harness's p50 / p99).
+    solve_times_s: Vec<f64>,
 }
 
 impl PlannerDriver {
@@ -304,6 +306,7 @@ impl PlannerDriver {
             seq: 0,
             stats: PlannerStats::default(),
             last_error: None,
+            solve_times_s: Vec::with_capacity(4096),
         }
     }
 
@@ -318,6 +321,11 @@ impl PlannerDriver {
     /// The last planner error, if any.
     pub fn last_error(&self) -> Option<&str> {
         self.last_error.as_deref()
+    }
+
+    /// The wall-clock time of every solve so far [s], in order.
+    pub fn solve_times_s(&self) -> &[f64] {
+        &self.solve_times_s
     }
 
     fn on_state(&mut self, e: &StateEstimate) {
@@ -368,6 +376,7 @@ impl PlannerDriver {
         self.stats.solves += 1;
         self.stats.wall_solve_total_s += wall_s;
         self.stats.wall_solve_max_s = self.stats.wall_solve_max_s.max(wall_s);
+        self.solve_times_s.push(wall_s);
         self.stats.charged_total_s += charged_ns as f64 * 1e-9;
         let t_pub = t + charged_ns;
         self.next_solve_ns = t_pub.max(t + s_to_ns(self.cfg.min_replan_period_s));

@@ -1,0 +1,572 @@
+//! The experiment harness behind `fkd-eval`: every controller on every path at every speed for a number of
+//! laps (path following, the paper's Fig. 3 / 4), and the optimal-connectivity task (Fig. 6), all in the
+//! planner lockstep ([`crate::closed_loop`]), measured on the ground truth.
+//!
+//! Path following, per run: the lap metrics of [`crate::metrics`] (Hausdorff, mean distance, 95th percentile
+//! |lateral error|, lap time per lap), the planner's wall-clock solve times (p50 / p99 / max), and a status:
+//! `ok` (every lap driven, never more than 1 m off the path), `failed` (left the path by more than 1 m: the run
+//! stops there and its means are not reported), `incomplete` (fewer laps than asked within the time limit),
+//! `error` (the controller could not be built or planned nothing).
+//!
+//! Connectivity, per controller: from a start state at rest to a goal state at rest; the optimizers solve
+//! eq. 9 (`Connector`), the IKD follows a racing line with a speed profile (a path CSV with a speed column).
+//! Time to goal is counted from the first motion to the first sample within `goal_tol_m` of the goal slower
+//! than `rest_mps`; the final errors are those at the end of the run (`settle_s` after reaching, or the time
+//! limit).
+
+use std::path::{Path as FsPath, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use fkd_common::config::ConfigFile;
+use fkd_common::geometry::Path;
+use serde::Serialize;
+
+use crate::closed_loop::{build_planner, load_path, planner_outcome, run_laps, Controller, LapRun};
+use crate::lockstep::{Lockstep, LockstepError, Trace};
+use crate::metrics::{quantile, LapMetrics};
+
+/// Wall-clock solve times of a run.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct SolveStats {
+    pub count: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+    pub mean_ms: f64,
+}
+
+impl SolveStats {
+    pub fn of(times_s: &[f64]) -> Self {
+        if times_s.is_empty() {
+            return Self::default();
+        }
+        let mut v: Vec<f64> = times_s.iter().map(|t| t * 1e3).collect();
+        let mean_ms = v.iter().sum::<f64>() / v.len() as f64;
+        let p50_ms = quantile(&mut v, 0.5);
+        let p99_ms = quantile(&mut v, 0.99);
+        Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms }
+    }
+}
+
+/// Means over the laps of a run that succeeded.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct LapMeans {
+    pub hausdorff_m: f64,
+    pub mean_distance_m: f64,
+    pub p95_lateral_m: f64,
+    pub lap_time_s: f64,
+}
+
+/// One path-following run.
+#[derive(Debug, Clone, Serialize)]
+pub struct FollowRun {
+    pub controller: String,
+    /// The path file's stem (`figure8`).
+    pub path: String,
+    pub path_file: String,
+    pub speed_mps: f64,
+    pub laps_requested: usize,
+    pub laps_completed: usize,
+    /// `ok`, `failed`, `incomplete` or `error` (module docs).
+    pub status: String,
+    pub max_distance_m: f64,
+    /// Every complete lap (also of a failed run, up to where it failed).
+    pub laps: Vec<LapMetrics>,
+    /// Means over the laps; only for `ok` runs.
+    pub mean: Option<LapMeans>,
+    /// The worst lap's Hausdorff distance; only for `ok` runs.
+    pub worst_hausdorff_m: Option<f64>,
+    pub solve: SolveStats,
+    pub plan_errors: u64,
+    pub sim_seconds: f64,
+    pub wall_seconds: f64,
+    /// The planner's last error, or why the run could not start.
+    pub error: Option<String>,
+    /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
+    #[serde(skip)]
+    pub trace: Vec<[f64; 4]>,
+}
+
+/// What a path-following experiment runs.
+#[derive(Debug, Clone)]
+pub struct FollowSpec {
+    pub controllers: Vec<Controller>,
+    pub paths: Vec<PathBuf>,
+    pub speeds: Vec<f64>,
+    pub laps: usize,
+    /// Runs in parallel (threads).
+    pub jobs: usize,
+    /// Ground truth kept in the traces [Hz] (of the sim's `truth_hz`).
+    pub trace_hz: f64,
+}
+
+fn stem(p: &FsPath) -> String {
+    p.file_stem().map_or_else(|| p.display().to_string(), |s| s.to_string_lossy().into_owned())
+}
+
+fn decimate(trace: &Trace, hz: f64) -> Vec<[f64; 4]> {
+    let t0 = trace.truth.first().map_or(0, |g| g.t_ns);
+    let step_ns = (1e9 / hz.max(1e-3)) as u64;
+    let mut next = 0u64;
+    let mut out = Vec::new();
+    for g in &trace.truth {
+        let t = g.t_ns - t0;
+        if t >= next {
+            out.push([t as f64 * 1e-9, g.state.x, g.state.y, g.state.vx]);
+            next = t + step_ns.saturating_sub(step_ns / 10);
+        }
+    }
+    out
+}
+
+/// Maps `f` over `items` on `jobs` threads, in order.
+pub fn par_map<T: Sync, R: Send>(items: &[T], jobs: usize, f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let next = AtomicUsize::new(0);
+    let out: Mutex<Vec<Option<R>>> = Mutex::new((0..items.len()).map(|_| None).collect());
+    std::thread::scope(|sc| {
+        for _ in 0..jobs.clamp(1, items.len().max(1)) {
+            sc.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                if i >= items.len() {
+                    break;
+                }
+                let r = f(&items[i]);
+                out.lock().expect("no worker panicked")[i] = Some(r);
+            });
+        }
+    });
+    out.into_inner().expect("no worker panicked").into_iter().map(|r| r.expect("every item ran")).collect()
+}
+
+/// The simulated time a run may take: twice the laps at speed, plus 10 s.
+pub fn max_time_s(path: &Path, laps: usize, speed: f64) -> f64 {
+    2.0 * laps as f64 * path.length / speed + 10.0
+}
+
+/// One path-following run of `controller` on `path` at `speed` (never an `Err`: a run that cannot start is
+/// reported with status `error`).
+pub fn follow_one(
+    cfg: &ConfigFile,
+    controller: &Controller,
+    path_file: &FsPath,
+    path: &Path,
+    speed: f64,
+    laps: usize,
+    trace_hz: f64,
+) -> FollowRun {
+    let mut run = FollowRun {
+        controller: controller.name().to_string(),
+        path: stem(path_file),
+        path_file: path_file.display().to_string(),
+        speed_mps: speed,
+        laps_requested: laps,
+        laps_completed: 0,
+        status: "error".into(),
+        max_distance_m: f64::NAN,
+        laps: Vec::new(),
+        mean: None,
+        worst_hausdorff_m: None,
+        solve: SolveStats::default(),
+        plan_errors: 0,
+        sim_seconds: 0.0,
+        wall_seconds: 0.0,
+        error: None,
+        trace: Vec::new(),
+    };
+    let wall = Instant::now();
+    let r: Result<LapRun, LockstepError> = build_planner(cfg, controller, path, speed)
+        .and_then(|p| run_laps(cfg, p, path, laps, max_time_s(path, laps, speed)));
+    run.wall_seconds = wall.elapsed().as_secs_f64();
+    let lr = match r {
+        Ok(lr) => lr,
+        Err(e) => {
+            run.error = Some(e.to_string());
+            return run;
+        }
+    };
+    let m = &lr.metrics;
+    run.laps_completed = m.laps.len().min(laps);
+    run.laps = m.laps.iter().take(laps).copied().collect();
+    run.max_distance_m = m.max_distance_m;
+    run.solve = SolveStats::of(&lr.solve_times_s);
+    run.plan_errors = lr.stats.planner.plan_errors;
+    run.sim_seconds = lr.stats.sim_seconds;
+    run.error = lr.last_error.clone();
+    run.trace = decimate(&lr.trace, trace_hz);
+    run.status = if m.failed || lr.aborted {
+        "failed"
+    } else if lr.stats.planner.published == 0 {
+        "error"
+    } else if run.laps_completed < laps {
+        "incomplete"
+    } else {
+        "ok"
+    }
+    .into();
+    if run.status == "ok" {
+        let n = run.laps.len() as f64;
+        let mean = |f: fn(&LapMetrics) -> f64| run.laps.iter().map(f).sum::<f64>() / n;
+        run.mean = Some(LapMeans {
+            hausdorff_m: mean(|l| l.hausdorff_m),
+            mean_distance_m: mean(|l| l.mean_distance_m),
+            p95_lateral_m: mean(|l| l.p95_lateral_m),
+            lap_time_s: mean(|l| l.lap_time_s),
+        });
+        run.worst_hausdorff_m = Some(run.laps.iter().map(|l| l.hausdorff_m).fold(0.0, f64::max));
+    }
+    run
+}
+
+/// Every run of `spec`, in the order path, speed, controller. `progress` is told each finished run.
+pub fn follow_all(
+    cfg: &ConfigFile,
+    spec: &FollowSpec,
+    progress: &(dyn Fn(&FollowRun) + Sync),
+) -> Result<Vec<FollowRun>, LockstepError> {
+    let paths: Vec<(PathBuf, Path)> =
+        spec.paths.iter().map(|f| load_path(f).map(|p| (f.clone(), p))).collect::<Result<_, _>>()?;
+    let mut jobs = Vec::new();
+    for (pi, _) in paths.iter().enumerate() {
+        for &v in &spec.speeds {
+            for c in &spec.controllers {
+                jobs.push((pi, v, c.clone()));
+            }
+        }
+    }
+    Ok(par_map(&jobs, spec.jobs, |(pi, v, c)| {
+        let (file, path) = &paths[*pi];
+        let r = follow_one(cfg, c, file, path, *v, spec.laps, spec.trace_hz);
+        progress(&r);
+        r
+    }))
+}
+
+fn f3(v: f64) -> String {
+    if v.is_finite() {
+        format!("{v:.3}")
+    } else {
+        String::new()
+    }
+}
+
+/// Every lap of every run as CSV (a run without a complete lap gets one row with empty lap fields).
+pub fn follow_laps_csv(runs: &[FollowRun]) -> String {
+    let mut s = String::from(
+        "controller,path,speed_mps,status,lap,lap_time_s,hausdorff_m,mean_distance_m,p95_lateral_m,max_lateral_m,\
+solve_p50_ms,solve_p99_ms\n",
+    );
+    for r in runs {
+        let head = format!("{},{},{},{}", r.controller, r.path, r.speed_mps, r.status);
+        let tail = format!("{},{}", f3(r.solve.p50_ms), f3(r.solve.p99_ms));
+        if r.laps.is_empty() {
+            s.push_str(&format!("{head},,,,,,,{tail}\n"));
+        }
+        for l in &r.laps {
+            s.push_str(&format!(
+                "{head},{},{:.3},{:.4},{:.4},{:.4},{:.4},{tail}\n",
+                l.lap, l.lap_time_s, l.hausdorff_m, l.mean_distance_m, l.p95_lateral_m, l.max_lateral_m
+            ));
+        }
+    }
+    s
+}
+
+/// The summary: per path, one row per speed and controller.
+pub fn follow_markdown(runs: &[FollowRun]) -> String {
+    let mut s = String::new();
+    let mut paths: Vec<&str> = runs.iter().map(|r| r.path.as_str()).collect();
+    paths.dedup();
+    for p in paths {
+        s.push_str(&format!(
+            "\n**{p}** (means over the laps; `FAILED`: left the path by more than 1 m, not averaged)\n\n\
+| v [m/s] | controller | status | laps | Hausdorff [m] | worst lap [m] | mean dist. [m] | p95 \\|lat\\| [m] | lap time [s] | solve p50 / p99 [ms] |\n\
+|---|---|---|---|---|---|---|---|---|---|\n"
+        ));
+        for r in runs.iter().filter(|r| r.path == p) {
+            let solve = if r.solve.count > 0 {
+                format!("{:.2} / {:.2}", r.solve.p50_ms, r.solve.p99_ms)
+            } else {
+                String::new()
+            };
+            let status = match r.status.as_str() {
+                "ok" => "ok".to_string(),
+                "failed" => format!("**FAILED** ({:.2} m off)", r.max_distance_m),
+                other => format!("**{}**", other.to_uppercase()),
+            };
+            let (h, w, md, p95, lt) = match &r.mean {
+                Some(m) => (
+                    f3(m.hausdorff_m),
+                    f3(r.worst_hausdorff_m.unwrap_or(f64::NAN)),
+                    f3(m.mean_distance_m),
+                    f3(m.p95_lateral_m),
+                    format!("{:.2}", m.lap_time_s),
+                ),
+                None => Default::default(),
+            };
+            s.push_str(&format!(
+                "| {} | {} | {status} | {}/{} | {h} | {w} | {md} | {p95} | {lt} | {solve} |\n",
+                r.speed_mps, r.controller, r.laps_completed, r.laps_requested
+            ));
+        }
+    }
+    s
+}
+
+/// The driven trace as CSV: `t_s,x,y,vx`.
+pub fn trace_csv(trace: &[[f64; 4]]) -> String {
+    let mut s = String::from("t_s,x,y,vx\n");
+    for p in trace {
+        s.push_str(&format!("{:.3},{:.4},{:.4},{:.3}\n", p[0], p[1], p[2], p[3]));
+    }
+    s
+}
+
+/// What the connectivity experiment runs.
+#[derive(Debug, Clone)]
+pub struct ConnectSpec {
+    pub controllers: Vec<Controller>,
+    /// The racing line (with a speed column) the IKD follows.
+    pub racing_line: PathBuf,
+    /// Start and goal: x, y [m], heading [rad], both at rest.
+    pub start: (f64, f64, f64),
+    pub goal: (f64, f64, f64),
+    pub max_s: f64,
+    pub goal_tol_m: f64,
+    pub rest_mps: f64,
+    pub settle_s: f64,
+    pub jobs: usize,
+}
+
+/// One connectivity run.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConnectRun {
+    pub controller: String,
+    /// `connector (eq. 9)` or `racing line`.
+    pub method: String,
+    pub reached: bool,
+    /// From the first motion to within the goal tolerance at rest [s].
+    pub time_to_goal_s: Option<f64>,
+    /// The first time within the goal tolerance at any speed, from the first motion [s].
+    pub time_first_within_s: Option<f64>,
+    pub peak_speed_mps: f64,
+    pub final_x: f64,
+    pub final_y: f64,
+    pub final_position_error_m: f64,
+    pub final_heading_error_rad: f64,
+    pub final_speed_mps: f64,
+    pub path_length_m: f64,
+    pub solve: SolveStats,
+    pub plan_errors: u64,
+    pub sim_seconds: f64,
+    pub wall_seconds: f64,
+    pub error: Option<String>,
+    #[serde(skip)]
+    pub trace: Vec<[f64; 4]>,
+}
+
+fn wrap(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
+}
+
+/// One connectivity run of `controller` (never an `Err`: failures are in the run).
+pub fn connect_one(cfg: &ConfigFile, spec: &ConnectSpec, controller: &Controller) -> ConnectRun {
+    let method = if controller.is_optimizer() { "connector (eq. 9)" } else { "racing line" };
+    let mut run = ConnectRun {
+        controller: controller.name().into(),
+        method: method.into(),
+        reached: false,
+        time_to_goal_s: None,
+        time_first_within_s: None,
+        peak_speed_mps: 0.0,
+        final_x: f64::NAN,
+        final_y: f64::NAN,
+        final_position_error_m: f64::NAN,
+        final_heading_error_rad: f64::NAN,
+        final_speed_mps: f64::NAN,
+        path_length_m: 0.0,
+        solve: SolveStats::default(),
+        plan_errors: 0,
+        sim_seconds: 0.0,
+        wall_seconds: 0.0,
+        error: None,
+        trace: Vec::new(),
+    };
+    let wall = Instant::now();
+    let r = connect_run(cfg, spec, controller, &mut run);
+    run.wall_seconds = wall.elapsed().as_secs_f64();
+    if let Err(e) = r {
+        run.error = Some(e.to_string());
+    }
+    run
+}
+
+fn connect_run(
+    cfg: &ConfigFile,
+    spec: &ConnectSpec,
+    controller: &Controller,
+    run: &mut ConnectRun,
+) -> Result<(), LockstepError> {
+    let planner = if controller.is_optimizer() {
+        crate::optim::connector(cfg, controller, spec.goal)?
+    } else {
+        let line = load_path(&spec.racing_line)?;
+        if line.speed.is_none() {
+            return Err(LockstepError::Param(format!(
+                "{}: the racing line needs a speed column (x,y,v)",
+                spec.racing_line.display()
+            )));
+        }
+        let v0 = line.speed.as_ref().map_or(0.0, |v| v.iter().copied().fold(0.0, f64::max));
+        build_planner(cfg, controller, &line, v0)?
+    };
+    let mut cfg = cfg.clone();
+    for (k, v) in
+        [("sim.initial_x", spec.start.0), ("sim.initial_y", spec.start.1), ("sim.initial_theta", spec.start.2)]
+    {
+        cfg.set(k, toml::Value::Float(v), "the connectivity start")?;
+    }
+    let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner)?;
+    let mut trace = Trace::default();
+    let (gx, gy, gth) = spec.goal;
+    let mut seen = 0;
+    let mut t_move: Option<u64> = None;
+    let mut t_reached: Option<u64> = None;
+    let mut t_within: Option<u64> = None;
+    let mut last: Option<(f64, f64)> = None;
+    let mut t = 0.0;
+    while t < spec.max_s {
+        sys.run(0.1, &mut trace)?;
+        t += 0.1;
+        for g in &trace.truth[seen..] {
+            let st = &g.state;
+            let speed = st.vx.hypot(st.vy);
+            run.peak_speed_mps = run.peak_speed_mps.max(speed);
+            if let Some((px, py)) = last {
+                run.path_length_m += (st.x - px).hypot(st.y - py);
+            }
+            last = Some((st.x, st.y));
+            if t_move.is_none() && speed > 0.02 {
+                t_move = Some(g.t_ns);
+            }
+            let d = (st.x - gx).hypot(st.y - gy);
+            if t_move.is_some() && d < spec.goal_tol_m {
+                t_within.get_or_insert(g.t_ns);
+                if speed < spec.rest_mps && t_reached.is_none() {
+                    t_reached = Some(g.t_ns);
+                }
+            }
+        }
+        seen = trace.truth.len();
+        if t_reached.is_some_and(|r| sys.now_ns().saturating_sub(r) as f64 * 1e-9 >= spec.settle_s) {
+            break;
+        }
+    }
+    let since = |t: Option<u64>| t.zip(t_move).map(|(a, b)| a.saturating_sub(b) as f64 * 1e-9);
+    run.reached = t_reached.is_some();
+    run.time_to_goal_s = since(t_reached);
+    run.time_first_within_s = since(t_within);
+    if let Some(g) = trace.truth.last() {
+        let st = &g.state;
+        run.final_x = st.x;
+        run.final_y = st.y;
+        run.final_position_error_m = (st.x - gx).hypot(st.y - gy);
+        run.final_heading_error_rad = wrap(st.theta - gth).abs();
+        run.final_speed_mps = st.vx.hypot(st.vy);
+    }
+    let (last_error, times) = planner_outcome(&sys);
+    run.solve = SolveStats::of(&times);
+    let stats = sys.stats();
+    run.plan_errors = stats.planner.plan_errors;
+    run.sim_seconds = stats.sim_seconds;
+    if run.error.is_none() {
+        run.error = last_error;
+    }
+    run.trace = decimate(&trace, 50.0);
+    Ok(())
+}
+
+/// Every controller of `spec`.
+pub fn connect_all(cfg: &ConfigFile, spec: &ConnectSpec, progress: &(dyn Fn(&ConnectRun) + Sync)) -> Vec<ConnectRun> {
+    par_map(&spec.controllers, spec.jobs, |c| {
+        let r = connect_one(cfg, spec, c);
+        progress(&r);
+        r
+    })
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or_else(|| "—".to_string(), |v| format!("{v:.digits$}"))
+}
+
+/// One row per controller.
+pub fn connect_csv(runs: &[ConnectRun]) -> String {
+    let mut s = String::from(
+        "controller,method,reached,time_to_goal_s,time_first_within_s,peak_speed_mps,final_x,final_y,\
+final_position_error_m,final_heading_error_rad,final_speed_mps,path_length_m,solve_p50_ms,solve_p99_ms\n",
+    );
+    for r in runs {
+        s.push_str(&format!(
+            "{},{},{},{},{},{:.3},{:.4},{:.4},{:.4},{:.4},{:.3},{:.3},{},{}\n",
+            r.controller,
+            r.method,
+            r.reached,
+            r.time_to_goal_s.map_or(String::new(), |v| format!("{v:.3}")),
+            r.time_first_within_s.map_or(String::new(), |v| format!("{v:.3}")),
+            r.peak_speed_mps,
+            r.final_x,
+            r.final_y,
+            r.final_position_error_m,
+            r.final_heading_error_rad,
+            r.final_speed_mps,
+            r.path_length_m,
+            f3(r.solve.p50_ms),
+            f3(r.solve.p99_ms)
+        ));
+    }
+    s
+}
+
+/// The connectivity table.
+pub fn connect_markdown(runs: &[ConnectRun], spec: &ConnectSpec) -> String {
+    let mut s = format!(
+        "\nFrom ({}, {}) heading {:.3} rad at rest to ({}, {}) heading {:.3} rad at rest; reached = within {} m of \
+the goal and slower than {} m/s; final errors {} s after reaching (or at the {} s limit).\n\n\
+| controller | method | reached | time to goal [s] | first within {} m [s] | peak speed [m/s] | final position error [m] | final heading error [rad] | driven length [m] | solve p50 / p99 [ms] |\n\
+|---|---|---|---|---|---|---|---|---|---|\n",
+        spec.start.0,
+        spec.start.1,
+        spec.start.2,
+        spec.goal.0,
+        spec.goal.1,
+        spec.goal.2,
+        spec.goal_tol_m,
+        spec.rest_mps,
+        spec.settle_s,
+        spec.max_s,
+        spec.goal_tol_m
+    );
+    for r in runs {
+        let solve =
+            if r.solve.count > 0 { format!("{:.2} / {:.2}", r.solve.p50_ms, r.solve.p99_ms) } else { String::new() };
+        let reached = match (&r.error, r.reached) {
+            (_, true) => "yes".to_string(),
+            (Some(e), false) => format!("**no** ({e})"),
+            (None, false) => "**no**".to_string(),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {reached} | {} | {} | {:.2} | {:.3} | {:.3} | {:.2} | {solve} |\n",
+            r.controller,
+            r.method,
+            opt(r.time_to_goal_s, 2),
+            opt(r.time_first_within_s, 2),
+            r.peak_speed_mps,
+            r.final_position_error_m,
+            r.final_heading_error_rad,
+            r.path_length_m
+        ));
+    }
+    s
+}
