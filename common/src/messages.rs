@@ -132,6 +132,8 @@ pub mod plan_status {
     pub const CONVERGED: u32 = 0;
     pub const MAX_ITERATIONS: u32 = 1;
     pub const FAILED: u32 = 2;
+    /// The task is done (goal reached at rest, or the laps driven): the plan holds the car at rest.
+    pub const DONE: u32 = 3;
 }
 
 /// The optimizer's output: controls from the origin state xi, the states the model predicts for them, and

@@ -20,11 +20,11 @@ use fkd_common::{Control, State, MAX_STEPS};
 pub enum PlanStatus {
     /// A plan to follow.
     #[default]
-    Ok = 0,
+    Ok = fkd_common::plan_status::CONVERGED,
     /// The solver stopped at its iteration limit; the plan is the best found.
-    MaxIterations = 1,
+    MaxIterations = fkd_common::plan_status::MAX_ITERATIONS,
     /// The task is done (the goal is reached, at rest): the plan holds the car still.
-    Done = 2,
+    Done = fkd_common::plan_status::DONE,
 }
 
 /// A planner's output: controls from the origin state on, the states it expects them to produce, and the

@@ -9,7 +9,8 @@ use crate::Plan;
 /// provenance; `t_origin_ns` is the time the history's newest state is valid for), published at `t_pub_ns`
 /// after a solve of `solve_ns`. At most [`MAX_STEPS`] controls are carried.
 ///
-/// `status`: [`crate::PlanStatus`] as its `u32` (0 converged / ok, 1 iteration limit, 2 done).
+/// `status`: [`crate::PlanStatus`] as its `u32` (`fkd_common::plan_status`: 0 converged / ok, 1 iteration
+/// limit, 3 done).
 pub fn control_plan(
     plan: &Plan,
     seq: u64,
