@@ -161,6 +161,13 @@ impl ExecutorCore {
         act
     }
 
+    /// Sets the rate limiters' memory: the speed and steering angle last commanded (as if the car had been
+    /// driven there). For simulating the executor from a state the car is already in (the optimizer's oracle).
+    pub fn seed(&mut self, v_prev: f64, steer_prev: f64) {
+        self.v_prev = v_prev;
+        self.steer_prev = steer_prev;
+    }
+
     /// The brake actuation (watchdog, shutdown): brake current, servo centred, speed and steering state reset.
     pub fn brake(&mut self) -> Actuation {
         self.v_prev = 0.0;

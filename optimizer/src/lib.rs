@@ -5,7 +5,15 @@
 //! that is given the state history at τ and the time of its newest state, and fills a [`Plan`]. The process
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
+pub mod config;
+pub mod follow;
+pub mod nls;
+pub mod oracle;
+
+pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
+pub use follow::PathFollower;
+pub use oracle::{SimCar, SimOracle};
 
 use fkd_common::{Control, State, MAX_STEPS};
 

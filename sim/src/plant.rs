@@ -169,6 +169,25 @@ impl Car {
         self.esc = EscMode::Released;
     }
 
+    /// Puts the car in state `s` (rear-axle pose, heading continuous, body twist, as [`Car::state`] reports it)
+    /// with the wheels steered at `steer` (servo at rest there: its command, rate-limited and lagged angles all
+    /// equal `steer`). The speed loop's set-point is the new motor speed and its integral is zero; the ESC mode
+    /// is kept. For rolling the true dynamics out from an estimated state (the optimizer's oracle).
+    pub fn set_state(&mut self, s: &State, steer: f64) {
+        let lr = self.p.vehicle.lr();
+        let (sn, cs) = s.theta.sin_cos();
+        self.body = [s.x + lr * cs, s.y + lr * sn, s.theta, s.vx, s.vy + lr * s.omega, s.omega];
+        let max = self.p.vehicle.max_steer_rad;
+        let steer = if steer.is_finite() { steer.clamp(-max, max) } else { 0.0 };
+        self.steer = steer;
+        self.steer_rate_limited = steer;
+        self.servo_cmd = (self.p.servo.servo_per_rad * steer + self.p.servo.servo_offset).clamp(0.0, 1.0);
+        self.setpoint = self.motor_speed();
+        self.integral = 0.0;
+        self.ax_prev = 0.0;
+        self.accel = (0.0, 0.0);
+    }
+
     pub fn esc_mode(&self) -> EscMode {
         self.esc
     }

@@ -1,0 +1,269 @@
+//! The `[optimizer]` configuration: `[optimizer.limits]`, `[optimizer.solver]`, `[optimizer.follow]`,
+//! `[optimizer.connect]` (see `config/default.toml` for every key, commented).
+
+use fkd_common::config::{ConfigError, ConfigFile};
+use fkd_common::MAX_STEPS;
+use serde::Deserialize;
+
+/// `[optimizer.limits]`: the controls' limits every plan respects.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsConfig {
+    pub wheelbase_m: f64,
+    pub max_steer_rad: f64,
+    pub v_max_mps: f64,
+}
+
+impl LimitsConfig {
+    /// The largest curvature the steering allows: tan(max steer) / L [1/m].
+    pub fn kappa_max(&self) -> f64 {
+        self.max_steer_rad.tan() / self.wheelbase_m
+    }
+}
+
+/// `[optimizer.solver]`: argmin's Gauss-Newton with a backtracking line search.
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SolverConfig {
+    pub max_iterations: u64,
+    pub tolerance: f64,
+    pub fd_step: f64,
+    pub armijo_c: f64,
+    pub backtrack_rho: f64,
+    pub max_evaluations: u32,
+    pub param_clip: f64,
+}
+
+/// `[optimizer.follow]`: path following (paper eq. 7).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FollowConfig {
+    pub horizon_s: f64,
+    pub speed_mps: f64,
+    pub v_min_mps: f64,
+    pub w_position: f64,
+    pub w_heading: f64,
+    pub w_speed: f64,
+    pub w_dv: f64,
+    pub w_domega: f64,
+    pub w_reg: f64,
+    pub localizer_back_m: f64,
+    pub localizer_ahead_m: f64,
+}
+
+/// `[optimizer.connect]`: optimal connectivity (paper eq. 9).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConnectConfig {
+    pub v_min_mps: f64,
+    pub alpha: f64,
+    pub n_min: usize,
+    pub n_max: usize,
+    pub n_search_step: usize,
+    pub cold_horizons_s: Vec<f64>,
+    pub w_position: f64,
+    pub w_heading: f64,
+    pub w_speed: f64,
+    pub w_dv: f64,
+    pub w_domega: f64,
+    pub w_reg: f64,
+    pub max_accel_mps2: f64,
+    pub max_decel_mps2: f64,
+    pub w_accel: f64,
+    pub done_position_m: f64,
+    pub done_heading_rad: f64,
+    pub done_speed_mps: f64,
+    pub release_position_m: f64,
+    pub hold_steps: usize,
+}
+
+/// `[optimizer]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimizerConfig {
+    pub limits: LimitsConfig,
+    pub solver: SolverConfig,
+    pub follow: FollowConfig,
+    pub connect: ConnectConfig,
+}
+
+/// A value outside its range, named by its dotted key.
+#[derive(Debug, thiserror::Error)]
+#[error("optimizer parameter `{key}` = {value}: {expected}")]
+pub struct OptimizerParamError {
+    pub key: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum OptimizerConfigError {
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    #[error(transparent)]
+    Param(#[from] OptimizerParamError),
+}
+
+fn check(key: &'static str, value: f64, ok: bool, expected: &'static str) -> Result<(), OptimizerParamError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(OptimizerParamError { key, value, expected })
+    }
+}
+
+impl OptimizerConfig {
+    /// Reads `[optimizer]` and checks every value.
+    pub fn from_config(cfg: &ConfigFile) -> Result<Self, OptimizerConfigError> {
+        let c: OptimizerConfig = cfg.section("optimizer")?;
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// The defaults of `config/default.toml`.
+    pub fn defaults() -> Self {
+        Self::from_config(&ConfigFile::builtin()).expect("the built-in [optimizer] section is valid (tested)")
+    }
+
+    pub fn validate(&self) -> Result<(), OptimizerParamError> {
+        const POS: &str = "expected a finite number > 0";
+        const NONNEG: &str = "expected a finite number >= 0";
+        let (l, s, f, c) = (&self.limits, &self.solver, &self.follow, &self.connect);
+        check("optimizer.limits.wheelbase_m", l.wheelbase_m, l.wheelbase_m > 0.0, POS)?;
+        check(
+            "optimizer.limits.max_steer_rad",
+            l.max_steer_rad,
+            l.max_steer_rad > 0.0 && l.max_steer_rad < 1.5,
+            "expected 0 < max_steer_rad < 1.5",
+        )?;
+        check("optimizer.limits.v_max_mps", l.v_max_mps, l.v_max_mps > 0.0, POS)?;
+        check("optimizer.solver.max_iterations", s.max_iterations as f64, s.max_iterations >= 1, "expected >= 1")?;
+        check("optimizer.solver.tolerance", s.tolerance, s.tolerance > 0.0, POS)?;
+        check("optimizer.solver.fd_step", s.fd_step, s.fd_step > 0.0 && s.fd_step < 0.1, "expected 0 < fd_step < 0.1")?;
+        check("optimizer.solver.armijo_c", s.armijo_c, s.armijo_c > 0.0 && s.armijo_c < 1.0, "expected 0 < c < 1")?;
+        check(
+            "optimizer.solver.backtrack_rho",
+            s.backtrack_rho,
+            s.backtrack_rho > 0.0 && s.backtrack_rho < 1.0,
+            "expected 0 < rho < 1",
+        )?;
+        check("optimizer.solver.max_evaluations", s.max_evaluations as f64, s.max_evaluations >= 2, "expected >= 2")?;
+        check("optimizer.solver.param_clip", s.param_clip, s.param_clip > 0.0, POS)?;
+
+        check(
+            "optimizer.follow.horizon_s",
+            f.horizon_s,
+            f.horizon_s > 0.0 && f.horizon_s <= MAX_STEPS as f64 * 0.05 + 1e-9,
+            "expected 0 < horizon_s <= 5 (100 steps of 0.05 s)",
+        )?;
+        check(
+            "optimizer.follow.v_min_mps",
+            f.v_min_mps,
+            f.v_min_mps < l.v_max_mps,
+            "expected v_min_mps < optimizer.limits.v_max_mps",
+        )?;
+        check(
+            "optimizer.follow.speed_mps",
+            f.speed_mps,
+            f.speed_mps > f.v_min_mps && f.speed_mps < l.v_max_mps,
+            "expected v_min_mps < speed_mps < optimizer.limits.v_max_mps",
+        )?;
+        for (key, v) in [
+            ("optimizer.follow.w_position", f.w_position),
+            ("optimizer.follow.w_heading", f.w_heading),
+            ("optimizer.follow.w_speed", f.w_speed),
+            ("optimizer.follow.w_dv", f.w_dv),
+            ("optimizer.follow.w_domega", f.w_domega),
+            ("optimizer.follow.localizer_back_m", f.localizer_back_m),
+            ("optimizer.connect.alpha", c.alpha),
+            ("optimizer.connect.w_heading", c.w_heading),
+            ("optimizer.connect.w_speed", c.w_speed),
+            ("optimizer.connect.w_dv", c.w_dv),
+            ("optimizer.connect.w_domega", c.w_domega),
+            ("optimizer.connect.w_accel", c.w_accel),
+        ] {
+            check(key, v, v >= 0.0, NONNEG)?;
+        }
+        for (key, v) in [
+            ("optimizer.follow.w_reg", f.w_reg),
+            ("optimizer.follow.localizer_ahead_m", f.localizer_ahead_m),
+            ("optimizer.connect.w_position", c.w_position),
+            ("optimizer.connect.w_reg", c.w_reg),
+            ("optimizer.connect.max_accel_mps2", c.max_accel_mps2),
+            ("optimizer.connect.max_decel_mps2", c.max_decel_mps2),
+            ("optimizer.connect.done_position_m", c.done_position_m),
+            ("optimizer.connect.done_heading_rad", c.done_heading_rad),
+            ("optimizer.connect.done_speed_mps", c.done_speed_mps),
+        ] {
+            check(key, v, v > 0.0, POS)?;
+        }
+        check(
+            "optimizer.connect.v_min_mps",
+            c.v_min_mps,
+            c.v_min_mps < 0.0,
+            "expected v_min_mps < 0 (rest must lie inside the speed range)",
+        )?;
+        check(
+            "optimizer.connect.n_min",
+            c.n_min as f64,
+            c.n_min >= 1 && c.n_min <= c.n_max,
+            "expected 1 <= n_min <= n_max",
+        )?;
+        check("optimizer.connect.n_max", c.n_max as f64, c.n_max <= MAX_STEPS, "expected n_max <= 100 (MAX_STEPS)")?;
+        check(
+            "optimizer.connect.hold_steps",
+            c.hold_steps as f64,
+            c.hold_steps >= 1 && c.hold_steps <= MAX_STEPS,
+            "expected 1 <= hold_steps <= 100",
+        )?;
+        check(
+            "optimizer.connect.release_position_m",
+            c.release_position_m,
+            c.release_position_m >= c.done_position_m,
+            "expected release_position_m >= done_position_m",
+        )?;
+        if c.cold_horizons_s.is_empty() {
+            return Err(OptimizerParamError {
+                key: "optimizer.connect.cold_horizons_s",
+                value: 0.0,
+                expected: "expected at least one horizon",
+            });
+        }
+        for &h in &c.cold_horizons_s {
+            check(
+                "optimizer.connect.cold_horizons_s",
+                h,
+                h > 0.0 && h <= MAX_STEPS as f64 * 0.05 + 1e-9,
+                "expected every horizon in (0, 5] s",
+            )?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid() {
+        let c = OptimizerConfig::defaults();
+        assert_eq!(c.follow.horizon_s, 1.0);
+        assert!((c.limits.kappa_max() - 0.499f64.tan() / 0.324).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_bad_value_is_named() {
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str("[optimizer.follow]\nhorizon_s = 7.0\n", "opt.toml").unwrap();
+        let e = OptimizerConfig::from_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("optimizer.follow.horizon_s"), "{e}");
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str("[optimizer.connect]\nv_min_mps = 0.0\n", "opt.toml").unwrap();
+        let e = OptimizerConfig::from_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("optimizer.connect.v_min_mps"), "{e}");
+        let mut cfg = ConfigFile::builtin();
+        let e = cfg.apply_str("[optimizer.solver]\nmax_iter = 3\n", "opt.toml").unwrap_err().to_string();
+        assert!(e.contains("max_iter"), "{e}");
+    }
+}

@@ -1,0 +1,371 @@
+//! The non-linear least-squares engine both planners share: the smooth reparametrization of the controls, the
+//! batched forward-difference Jacobian, and argmin's Gauss-Newton with a backtracking line search.
+//!
+//! **Parametrization.** A plan of `n` controls is `2n` unconstrained parameters `(p_i, q_i)`:
+//!
+//! ```text
+//! v_i = v_mid + v_half · tanh(p_i)              v_mid = (v_min + v_max) / 2, v_half = (v_max - v_min) / 2
+//! ω_i = v_i · κ_max · tanh(q_i)                  κ_max = tan(δ_max) / L
+//! ```
+//!
+//! so every parameter vector maps to controls inside the limits (`v ∈ (v_min, v_max)`,
+//! `|ω| < |v| κ_max`) and Gauss-Newton needs no constraints. `q` is a normalized curvature, so a speed change
+//! (`p`) keeps the path's shape. The cost of the choice: the limits are approached only asymptotically, and
+//! near `tanh` saturation the gradient fades (starts are clipped to `|p|, |q| ≤ param_clip`; a small
+//! `w_reg · (p, q)` residual keeps `JᵀJ` positive definite, so argmin's inversion never fails).
+//!
+//! **Jacobian.** Forward differences on the parameters: the base sequence and the `2n` sequences with one
+//! parameter moved by `fd_step` are `2n + 1` candidates of ONE [`ForwardModel::rollout`] call (41 for
+//! `n = 20`); column `j` is `(r(p + h e_j) − r(p)) / h`. Residuals that do not involve the model (smoothness,
+//! regularization) are differenced the same way (they are exact up to `O(h)`).
+//!
+//! **Solver.** argmin 0.11's `GaussNewtonLS` with `BacktrackingLineSearch` + Armijo over nalgebra
+//! `DVector`/`DMatrix`. Its line search scores a point by `‖r‖` (not `‖r‖²`); its Armijo test uses the
+//! gradient `Jᵀr` (of `½‖r‖²`), which only makes the test stricter by the factor `‖r‖` — harmless with
+//! `c = 1e-4`. The line search has no iteration limit of its own, so the engine counts single rollouts and
+//! stops the solve past `max_evaluations`; whatever happens, the best point ever evaluated is the result.
+//! argmin allocates per iteration (the residual and Jacobian it receives by value, `JᵀJ`, its inverse,
+//! clones of the parameter vector); the engine's own buffers (controls, states, residuals of all
+//! candidates) are allocated once in [`Engine::new`].
+
+use std::cell::RefCell;
+
+use argmin::core::{Error as ArgminError, Executor, IterState, Jacobian, Operator, State as _, TerminationReason};
+use argmin::solver::gaussnewton::GaussNewtonLS;
+use argmin::solver::linesearch::condition::ArmijoCondition;
+use argmin::solver::linesearch::BacktrackingLineSearch;
+use fkd_common::{Control, State, MAX_STEPS};
+use nalgebra::{DMatrix, DVector};
+
+use crate::config::SolverConfig;
+use crate::{ForwardModel, ModelError, PlanError, PlanStatus, HISTORY};
+
+/// Residual value given to every row of a candidate whose rollout is not finite (the line search backs off).
+const PENALTY: f64 = 1e3;
+
+/// The map from unconstrained parameters to controls within the limits (see the module doc).
+#[derive(Debug, Clone, Copy)]
+pub struct Mapping {
+    pub v_min: f64,
+    pub v_max: f64,
+    pub kappa_max: f64,
+}
+
+impl Mapping {
+    pub fn control(&self, p: f64, q: f64) -> Control {
+        let mid = 0.5 * (self.v_min + self.v_max);
+        let half = 0.5 * (self.v_max - self.v_min);
+        let v = mid + half * p.tanh();
+        Control { v, omega: v * self.kappa_max * q.tanh() }
+    }
+
+    /// The parameters of `c` (clipped to `±clip`; a control outside the limits maps to the nearest inside).
+    pub fn params(&self, c: Control, clip: f64) -> (f64, f64) {
+        let mid = 0.5 * (self.v_min + self.v_max);
+        let half = 0.5 * (self.v_max - self.v_min);
+        let t = ((c.v - mid) / half).clamp(-0.9999, 0.9999);
+        let p = t.atanh().clamp(-clip, clip);
+        let v = mid + half * p.tanh();
+        let q = if v.abs() < 1e-9 {
+            0.0
+        } else {
+            (c.omega / (v * self.kappa_max)).clamp(-0.9999, 0.9999).atanh().clamp(-clip, clip)
+        };
+        (p, q)
+    }
+
+    /// Controls of a parameter vector (`out.len()` = `params.len() / 2`).
+    pub fn controls(&self, params: &[f64], out: &mut [Control]) {
+        for (c, pq) in out.iter_mut().zip(params.chunks_exact(2)) {
+            *c = self.control(pq[0], pq[1]);
+        }
+    }
+}
+
+/// A least-squares objective over one candidate's rollout.
+pub trait Objective {
+    /// Residual rows for a horizon of `n` steps.
+    fn rows(&self, n: usize) -> usize;
+    /// Writes the residuals of a candidate: its parameters (`2n`), its controls and its predicted states (`n`).
+    fn residuals(&self, params: &[f64], controls: &[Control], states: &[State], out: &mut [f64]);
+}
+
+/// What a solve produced (the best point itself is in [`Engine::best_params`] and friends).
+#[derive(Debug, Clone, Copy)]
+pub struct Solved {
+    /// Σ r² at the best point.
+    pub cost: f64,
+    /// Gauss-Newton iterations (Jacobians) done.
+    pub iterations: u32,
+    pub status: PlanStatus,
+    /// Single rollouts (line-search trials) and batched Jacobian rollouts.
+    pub evaluations: u32,
+}
+
+/// The model and every buffer a solve needs, allocated once.
+pub struct Engine {
+    pub model: Box<dyn ForwardModel + Send>,
+    pub history: [[State; HISTORY]; 1],
+    controls: Vec<Control>,
+    states: Vec<State>,
+    res: Vec<f64>,
+    scratch: Vec<f64>,
+    last_params: Vec<f64>,
+    last_res: Vec<f64>,
+    have_last: bool,
+    pub best_params: Vec<f64>,
+    pub best_controls: Vec<Control>,
+    pub best_states: Vec<State>,
+    pub best_cost: f64,
+    evaluations: u32,
+    jacobians: u32,
+    model_error: Option<ModelError>,
+}
+
+impl Engine {
+    /// `rows_per_step`: the most residual rows per step any objective used with it has.
+    pub fn new(model: Box<dyn ForwardModel + Send>, rows_per_step: usize) -> Self {
+        let cand = 2 * MAX_STEPS + 1;
+        let rows = rows_per_step * MAX_STEPS + 16;
+        Self {
+            model,
+            history: [[State::default(); HISTORY]],
+            controls: vec![Control::default(); cand * MAX_STEPS],
+            states: vec![State::default(); cand * MAX_STEPS],
+            res: vec![0.0; cand * rows],
+            scratch: vec![0.0; 2 * MAX_STEPS],
+            last_params: vec![0.0; 2 * MAX_STEPS],
+            last_res: vec![0.0; rows],
+            have_last: false,
+            best_params: vec![0.0; 2 * MAX_STEPS],
+            best_controls: vec![Control::default(); MAX_STEPS],
+            best_states: vec![State::default(); MAX_STEPS],
+            best_cost: f64::INFINITY,
+            evaluations: 0,
+            jacobians: 0,
+            model_error: None,
+        }
+    }
+
+    fn begin(&mut self) {
+        self.have_last = false;
+        self.best_cost = f64::INFINITY;
+        self.evaluations = 0;
+        self.jacobians = 0;
+        self.model_error = None;
+    }
+
+    fn keep_if_best(&mut self, params: &[f64], cand: usize, n: usize, cost: f64) {
+        if cost < self.best_cost {
+            self.best_cost = cost;
+            self.best_params[..2 * n].copy_from_slice(params);
+            self.best_controls[..n].copy_from_slice(&self.controls[cand * n..(cand + 1) * n]);
+            self.best_states[..n].copy_from_slice(&self.states[cand * n..(cand + 1) * n]);
+        }
+    }
+
+    /// Residuals at `params` into `last_res` (cached: the same point twice costs one rollout).
+    fn evaluate<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        n: usize,
+        params: &[f64],
+        max_evals: u32,
+    ) -> Result<(), ArgminError> {
+        let rows = obj.rows(n);
+        if self.have_last && self.last_params[..2 * n] == *params {
+            return Ok(());
+        }
+        if self.evaluations >= max_evals {
+            return Err(ArgminError::msg("evaluation budget spent"));
+        }
+        self.evaluations += 1;
+        map.controls(params, &mut self.controls[..n]);
+        let finite = match self.model.rollout(&self.history, &self.controls[..n], n, &mut self.states[..n]) {
+            Ok(()) => true,
+            Err(ModelError::NonFinite { .. }) => false,
+            Err(e) => {
+                let msg = e.to_string();
+                self.model_error = Some(e);
+                return Err(ArgminError::msg(msg));
+            }
+        };
+        let out = &mut self.last_res[..rows];
+        obj.residuals(params, &self.controls[..n], &self.states[..n], out);
+        if finite && out.iter().all(|r| r.is_finite()) && self.states[..n].iter().all(State::is_finite) {
+            let cost = out.iter().map(|r| r * r).sum();
+            self.keep_if_best(params, 0, n, cost);
+        } else {
+            out.fill(PENALTY);
+        }
+        self.last_params[..2 * n].copy_from_slice(params);
+        self.have_last = true;
+        Ok(())
+    }
+
+    /// The `2n + 1` candidates of a forward-difference Jacobian in one rollout call; residuals of candidate
+    /// `b` in `res[b * rows..(b + 1) * rows]`.
+    pub fn jacobian_rollout<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        n: usize,
+        params: &[f64],
+        h: f64,
+    ) -> Result<(), ModelError> {
+        let rows = obj.rows(n);
+        let m = 2 * n;
+        let batch = m + 1;
+        for b in 0..batch {
+            let pp = &mut self.scratch[..m];
+            pp.copy_from_slice(params);
+            if b > 0 {
+                pp[b - 1] += h;
+            }
+            map.controls(pp, &mut self.controls[b * n..(b + 1) * n]);
+        }
+        self.model.rollout(&self.history, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
+        for b in 0..batch {
+            let pp = &mut self.scratch[..m];
+            pp.copy_from_slice(params);
+            if b > 0 {
+                pp[b - 1] += h;
+            }
+            obj.residuals(
+                pp,
+                &self.controls[b * n..(b + 1) * n],
+                &self.states[b * n..(b + 1) * n],
+                &mut self.res[b * rows..(b + 1) * rows],
+            );
+        }
+        if let Some(bad) = self.res[..batch * rows].iter().position(|r| !r.is_finite()) {
+            return Err(ModelError::NonFinite { candidate: bad / rows, step: (bad % rows) * n / rows.max(1) });
+        }
+        Ok(())
+    }
+
+    /// Residuals of candidate `b` of the last [`Engine::jacobian_rollout`].
+    pub fn candidate_residuals(&self, rows: usize, b: usize) -> &[f64] {
+        &self.res[b * rows..(b + 1) * rows]
+    }
+
+    fn jacobian<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        n: usize,
+        params: &[f64],
+        h: f64,
+    ) -> Result<DMatrix<f64>, ArgminError> {
+        let rows = obj.rows(n);
+        self.jacobians += 1;
+        if let Err(e) = self.jacobian_rollout(obj, map, n, params, h) {
+            let msg = e.to_string();
+            if !matches!(e, ModelError::NonFinite { .. }) {
+                self.model_error = Some(e);
+            }
+            return Err(ArgminError::msg(msg));
+        }
+        let cost = self.res[..rows].iter().map(|r| r * r).sum();
+        self.keep_if_best(params, 0, n, cost);
+        let res = &self.res;
+        Ok(DMatrix::from_fn(rows, 2 * n, |r, j| (res[(j + 1) * rows + r] - res[r]) / h))
+    }
+
+    /// Minimizes `obj` over `n` steps from the parameters `p0` (`2n`). The best point is left in
+    /// `best_params`, `best_controls`, `best_states`.
+    pub fn solve<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: Mapping,
+        n: usize,
+        p0: &[f64],
+        cfg: &SolverConfig,
+    ) -> Result<Solved, PlanError> {
+        self.begin();
+        let argmin_err = |e: ArgminError| PlanError::Config(format!("solver setup: {e}"));
+        let ls = BacktrackingLineSearch::new(ArmijoCondition::new(cfg.armijo_c).map_err(argmin_err)?)
+            .rho(cfg.backtrack_rho)
+            .map_err(argmin_err)?;
+        let solver = GaussNewtonLS::new(ls).with_tolerance(cfg.tolerance).map_err(argmin_err)?;
+        let op = Nls { eng: RefCell::new(self), obj, map, n, h: cfg.fd_step, max_evals: cfg.max_evaluations };
+        let init = DVector::from_column_slice(p0);
+        type St = IterState<DVector<f64>, DVector<f64>, DMatrix<f64>, (), (), f64>;
+        let exec: Executor<_, _, St> = Executor::new(op, solver);
+        let run = exec.configure(|s| s.param(init).max_iters(cfg.max_iterations)).ctrlc(false).timer(false).run();
+        let status = match &run {
+            Ok(r) => match r.state.get_termination_reason() {
+                Some(TerminationReason::SolverConverged) => PlanStatus::Ok,
+                _ => PlanStatus::MaxIterations,
+            },
+            Err(_) => PlanStatus::MaxIterations,
+        };
+        drop(run);
+        if let Some(e) = self.model_error.take() {
+            return Err(PlanError::Model(e));
+        }
+        if !self.best_cost.is_finite() {
+            return Err(PlanError::NonFinitePlan(format!(
+                "no finite rollout of {} from the start point (model {})",
+                n,
+                self.model.name()
+            )));
+        }
+        Ok(Solved {
+            cost: self.best_cost,
+            iterations: self.jacobians,
+            status,
+            evaluations: self.evaluations + self.jacobians,
+        })
+    }
+}
+
+/// The problem as argmin sees it.
+struct Nls<'a, O: Objective> {
+    eng: RefCell<&'a mut Engine>,
+    obj: &'a O,
+    map: Mapping,
+    n: usize,
+    h: f64,
+    max_evals: u32,
+}
+
+impl<O: Objective> Operator for Nls<'_, O> {
+    type Param = DVector<f64>;
+    type Output = DVector<f64>;
+
+    fn apply(&self, p: &DVector<f64>) -> Result<DVector<f64>, ArgminError> {
+        let mut e = self.eng.borrow_mut();
+        e.evaluate(self.obj, &self.map, self.n, p.as_slice(), self.max_evals)?;
+        Ok(DVector::from_column_slice(&e.last_res[..self.obj.rows(self.n)]))
+    }
+}
+
+impl<O: Objective> Jacobian for Nls<'_, O> {
+    type Param = DVector<f64>;
+    type Jacobian = DMatrix<f64>;
+
+    fn jacobian(&self, p: &DVector<f64>) -> Result<DMatrix<f64>, ArgminError> {
+        self.eng.borrow_mut().jacobian(self.obj, &self.map, self.n, p.as_slice(), self.h)
+    }
+}
+
+/// Shifts a plan's parameters `k` steps earlier (the first `k` controls are in the past), padding with the
+/// last pair; `params` holds `n` pairs.
+pub fn shift_params(params: &mut [f64], k: usize) {
+    let n = params.len() / 2;
+    if n == 0 || k == 0 {
+        return;
+    }
+    let kept = n.saturating_sub(k);
+    if kept > 0 {
+        params.copy_within(2 * k..2 * n, 0);
+    }
+    let last = if kept > 0 { kept - 1 } else { n - 1 };
+    let (lp, lq) = (params[2 * last], params[2 * last + 1]);
+    for i in kept..n {
+        params[2 * i] = lp;
+        params[2 * i + 1] = lq;
+    }
+}

@@ -1,0 +1,190 @@
+//! The oracle: [`SimOracle`], a [`ForwardModel`] that rolls control sequences out through the simulator's
+//! true dynamics (`fkd_sim::plant::Car`, SimParams) behind the executor's own control mapping
+//! (`fkd_executor::core::ExecutorCore`: speed clip and rate limits, κ = ω / max(|v|, 0.3), δ = atan(L κ),
+//! steering rate limit, calibration to ERPM and servo, the same rounding the VESC frames apply). So it predicts
+//! what the commanded `(v, ω)` really do to the simulated car: the bound on what any learned model can reach.
+//! Deterministic and noise-free.
+//!
+//! **Hidden state.** The plant has state a [`State`] does not carry; from the newest history state ξ:
+//! - pose and twist: ξ (rear-axle pose, continuous heading, body `vx, vy, ω`, converted to the centre of mass);
+//! - steering angle (servo, its rate limiter and lag all at rest there): the kinematic `δ = atan(L ω / vx)`
+//!   for `|vx| ≥ 0.3 m/s`, else 0 (under understeer at speed the true angle is somewhat larger);
+//! - ESC: driving, its set-point at the present motor speed, the PI integral zero (the drag-balancing share
+//!   of the integral builds up again within about 0.1 s);
+//! - executor rate limiters: last commanded speed = ξ's `vx`, last steering = the δ above.
+//!
+//! The firmware's command timeout does not apply (the executor refreshes the motor command every period).
+
+use fkd_common::config::{Calibration, ConfigFile};
+use fkd_common::{actuation_mode, Control, ControlQueue, State};
+use fkd_executor::core::{ExecutorConfig, ExecutorCore};
+use fkd_sim::{Car, SimParams};
+
+use crate::{ForwardModel, ModelError, HISTORY};
+use fkd_learn::model::{check_rollout_shapes, history_of};
+
+/// The simulated car behind the executor's mapping, stepped one control period at a time. The oracle's core,
+/// and a car for closed-loop tests.
+#[derive(Clone)]
+pub struct SimCar {
+    pub car: Car,
+    pub exec: ExecutorCore,
+    cal: Calibration,
+    queue: ControlQueue,
+    tau_ns: u64,
+    substeps: u64,
+    t_ns: u64,
+}
+
+impl SimCar {
+    /// A car at rest at `params`' initial pose; one control lasts `tau_s`.
+    pub fn new(params: &SimParams, exec: ExecutorConfig, cal: Calibration, tau_s: f64) -> Self {
+        let tau_ns = (tau_s * 1e9).round() as u64;
+        let substeps = ((tau_s * params.physics_hz).round() as u64).max(1);
+        let queue = ControlQueue { len: 1, dt_ns: tau_ns, ..Default::default() };
+        Self { car: Car::new(params), exec: ExecutorCore::new(exec, cal), cal, queue, tau_ns, substeps, t_ns: 0 }
+    }
+
+    /// From the built-in configuration (`[sim]`, `[executor]`, `[calibration]`).
+    pub fn from_config(cfg: &ConfigFile, tau_s: f64) -> Result<Self, String> {
+        let p = SimParams::from_config(cfg).map_err(|e| e.to_string())?;
+        let e: ExecutorConfig = cfg.section("executor").map_err(|e| e.to_string())?;
+        let c: Calibration = cfg.section("calibration").map_err(|e| e.to_string())?;
+        Ok(Self::new(&p, e, c, tau_s))
+    }
+
+    /// Puts the car in state `s` with the hidden state estimated as the module doc says.
+    pub fn set_state(&mut self, s: &State) {
+        let steer = if s.vx.abs() >= 0.3 {
+            (self.cal.wheelbase_m * s.omega / s.vx).atan().clamp(-self.cal.max_steer(), self.cal.max_steer())
+        } else {
+            0.0
+        };
+        // The ESC is driving (set_state then puts its set-point at the motor speed).
+        let erpm = if s.vx == 0.0 { 0.0 } else { self.cal.erpm_for_speed(s.vx) };
+        self.car.set_rpm(erpm.round());
+        self.car.set_state(s, steer);
+        self.exec.seed(s.vx, steer);
+    }
+
+    /// Applies `c` for one period as the executor would (DRIVE; a non-finite control brakes).
+    pub fn step(&mut self, c: Control) {
+        self.queue.controls[0] = c;
+        self.queue.t_start_ns = self.t_ns;
+        let act = self.exec.step(Some(&self.queue), self.t_ns, self.t_ns);
+        if act.mode == actuation_mode::BRAKE {
+            self.car.set_brake(act.brake_current);
+        } else {
+            self.car.set_rpm(act.erpm.round());
+        }
+        // SET_SERVO_POS carries the position × 1000 as an integer.
+        self.car.set_servo((act.servo * 1000.0).round() / 1000.0);
+        for _ in 0..self.substeps {
+            self.car.step();
+        }
+        self.t_ns += self.tau_ns;
+    }
+
+    /// The rear-axle state with the continuous heading (as the estimator reports it).
+    pub fn state(&self) -> State {
+        State { theta: self.car.heading_unwrapped(), ..self.car.state() }
+    }
+}
+
+/// The simulator's true dynamics as a [`ForwardModel`].
+pub struct SimOracle {
+    template: SimCar,
+    car: SimCar,
+    tau_s: f64,
+}
+
+impl SimOracle {
+    pub fn new(params: &SimParams, exec: ExecutorConfig, cal: Calibration, tau_s: f64) -> Self {
+        let template = SimCar::new(params, exec, cal, tau_s);
+        Self { car: template.clone(), template, tau_s }
+    }
+
+    /// From `[sim]`, `[executor]` and `[calibration]` of `cfg`.
+    pub fn from_config(cfg: &ConfigFile, tau_s: f64) -> Result<Self, String> {
+        let template = SimCar::from_config(cfg, tau_s)?;
+        Ok(Self { car: template.clone(), template, tau_s })
+    }
+}
+
+impl ForwardModel for SimOracle {
+    fn name(&self) -> &str {
+        "sim oracle"
+    }
+
+    fn tau_s(&self) -> f64 {
+        self.tau_s
+    }
+
+    fn rollout(
+        &mut self,
+        histories: &[[State; HISTORY]],
+        controls: &[Control],
+        n: usize,
+        out: &mut [State],
+    ) -> Result<(), ModelError> {
+        let batch = check_rollout_shapes(histories, controls, n, out)?;
+        for b in 0..batch {
+            let xi = history_of(histories, b)[HISTORY - 1];
+            self.car.clone_from(&self.template);
+            self.car.set_state(&xi);
+            for i in 0..n {
+                self.car.step(controls[b * n + i]);
+                let s = self.car.state();
+                if !s.is_finite() {
+                    return Err(ModelError::NonFinite { candidate: b, step: i });
+                }
+                out[b * n + i] = s;
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_oracle_holds_a_steady_circle_and_is_deterministic() {
+        let cfg = ConfigFile::builtin();
+        let mut o = SimOracle::from_config(&cfg, 0.05).unwrap();
+        // Steady on a 2 m circle at 1 m/s (the plant's radius is the kinematic one within a few % here).
+        let s0 = State { x: 0.0, y: 0.0, theta: 0.3, vx: 1.0, vy: 0.0, omega: 0.5 };
+        let h = [[s0; HISTORY]];
+        let n = 20;
+        let c = vec![Control { v: 1.0, omega: 0.5 }; n];
+        let mut a = vec![State::default(); n];
+        let mut b = vec![State::default(); n];
+        o.rollout(&h, &c, n, &mut a).unwrap();
+        o.rollout(&h, &c, n, &mut b).unwrap();
+        assert_eq!(a, b, "deterministic");
+        let end = a[n - 1];
+        assert!((end.vx - 1.0).abs() < 0.05, "speed held: {end:?}");
+        assert!((end.theta - (0.3 + 0.5)).abs() < 0.08, "turned 0.5 rad in 1 s: {end:?}");
+        // Centre of the circle: 2 m to the left of the start.
+        let (cx, cy) = (-2.0 * 0.3f64.sin(), 2.0 * 0.3f64.cos());
+        for s in &a {
+            let r = (s.x - cx).hypot(s.y - cy);
+            assert!((r - 2.0).abs() < 0.06, "radius {r} at {s:?}");
+        }
+    }
+
+    #[test]
+    fn the_oracle_brakes_with_the_esc_ramp() {
+        let mut o = SimOracle::from_config(&ConfigFile::builtin(), 0.05).unwrap();
+        let s0 = State { vx: 3.0, ..Default::default() };
+        let n = 60;
+        let mut out = vec![State::default(); n];
+        o.rollout(&[[s0; HISTORY]], &vec![Control::default(); n], n, &mut out).unwrap();
+        // The executor ramps the command down at 8 m/s²: about 0.4 s to zero.
+        assert!(out[3].vx > 1.0, "{:?}", out[3]);
+        // The speed loop overshoots through zero (its integral), then settles at rest: the true plant's way.
+        assert!(out[12].vx < 0.0 && out.iter().all(|s| s.vx > -0.5), "{:?}", out[12]);
+        assert!(out[n - 1].vx.abs() < 0.01 && (0.4..1.0).contains(&out[n - 1].x), "{:?}", out[n - 1]);
+    }
+}
