@@ -302,3 +302,159 @@ impl Planner for PathFollower {
         self.last = None;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_learn::model::KinematicBicycle;
+    use proptest::prelude::*;
+
+    const TAU_NS: u64 = 50_000_000;
+
+    fn figure8() -> Path {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../paths/figure8.csv");
+        Path::from_csv(&p, 0.05).unwrap()
+    }
+
+    fn follower(path: Path, speed: f64) -> PathFollower {
+        let cfg = OptimizerConfig::defaults();
+        let m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+        PathFollower::new(Box::new(m), path, speed, &cfg).unwrap()
+    }
+
+    /// The car exactly on the path at progress `s`, moving along it at `v`.
+    fn on_path(path: &Path, s: f64, v: f64, theta_offset: f64) -> [State; HISTORY] {
+        let mut h = [State::default(); HISTORY];
+        for (k, st) in h.iter_mut().enumerate() {
+            let sk = s - (HISTORY - 1 - k) as f64 * v * 0.05;
+            let (x, y, th, kappa) = path.at(sk);
+            *st = State { x, y, theta: th + theta_offset, vx: v, vy: 0.0, omega: v * kappa };
+        }
+        h
+    }
+
+    #[test]
+    fn the_reference_keeps_to_its_branch_through_the_crossing() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut plan = Plan::new();
+        let (mut last_progress, mut t) = (f64::NEG_INFINITY, 1_000_000_000u64);
+        let mut s = 0.0;
+        let mut crossings = 0;
+        // Two laps, 0.1 m (one τ at 2 m/s) per plan; the car's heading counts whole turns as the estimator's does.
+        while s < 2.0 * path.length {
+            let hist = on_path(&path, s, 2.0, 0.0);
+            f.plan(&hist, t, &mut plan).unwrap();
+            let loc = f.located().unwrap();
+            assert!(loc.progress > last_progress && (loc.progress - s).abs() < 0.05, "s {s}: located {loc:?}");
+            last_progress = loc.progress;
+            let theta = hist[HISTORY - 1].theta;
+            let r = f.reference();
+            assert!((r[0].theta - theta).abs() < 0.1, "s {s}: reference heading {} vs car {theta}", r[0].theta);
+            for (i, p) in r.iter().enumerate() {
+                let expect = loc.progress + 2.0 * 0.05 * (i + 1) as f64;
+                assert!((p.progress - expect).abs() < 1e-9, "s {s}: point {i} at progress {}", p.progress);
+                let (x, y, _, _) = path.at(expect);
+                assert!((p.x - x).abs() < 1e-9 && (p.y - y).abs() < 1e-9);
+                if i > 0 {
+                    assert!((p.theta - r[i - 1].theta).abs() < 0.1, "heading jump at s {s}, point {i}");
+                }
+            }
+            if (hist[HISTORY - 1].x.hypot(hist[HISTORY - 1].y)) < 0.05 {
+                crossings += 1;
+            }
+            s += 0.1;
+            t += TAU_NS * 2;
+        }
+        assert!(crossings >= 4, "{crossings} plans at the crossing");
+    }
+
+    #[test]
+    fn the_speed_column_sets_the_reference_speed() {
+        let text = "# closed\nx,y,v\n0,0,1\n4,0,3\n4,4,3\n0,4,1\n";
+        let path = Path::parse(text, "sq", 0.05).unwrap();
+        let mut r = [RefPoint::default(); 3];
+        build_reference(&path, 2.0, 0.0, 9.0, 0.05, &mut r);
+        assert!((r[0].v - 2.0).abs() < 1e-6, "{:?}", r[0]);
+        assert!((r[0].progress - (2.0 + 2.0 * 0.05)).abs() < 1e-6);
+        // An open path: the reference stops at the end.
+        let path = Path::parse("x,y\n0,0\n1,0\n2,0\n", "line", 0.05).unwrap();
+        let mut r = [RefPoint::default(); 20];
+        build_reference(&path, 1.9, 0.0, 1.0, 0.05, &mut r);
+        assert!((r[19].x - 2.0).abs() < 1e-9 && r[19].v == 0.0);
+    }
+
+    #[test]
+    fn the_warm_start_is_the_last_plan_shifted_by_the_elapsed_steps() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut plan = Plan::new();
+        let t0 = 5_000_000_000u64;
+        f.plan(&on_path(&path, 1.0, 2.0, 0.0), t0, &mut plan).unwrap();
+        let solved = f.params().to_vec();
+        // 3 steps later (2.9 τ rounds to 3).
+        assert!(f.warm_start(t0 + 3 * TAU_NS - TAU_NS / 10));
+        let n = f.horizon_steps();
+        let w = f.params();
+        assert_eq!(&w[..2 * (n - 3)], &solved[6..]);
+        for i in n - 3..n {
+            assert_eq!(&w[2 * i..2 * i + 2], &solved[2 * n - 2..]);
+        }
+        // Too late (a whole horizon) or going back in time: cold start.
+        assert!(!f.warm_start(t0 + 3 * TAU_NS + n as u64 * TAU_NS));
+        f.prev_t_ns = Some(t0);
+        assert!(!f.warm_start(t0 - 1));
+        // A cold start asks for the reference speed and the path's curvature.
+        f.cold_start();
+        let c = f.map.control(f.params()[0], f.params()[1]);
+        assert!((c.v - f.reference()[0].v).abs() < 1e-6 && (c.omega - c.v * f.reference()[0].kappa).abs() < 1e-6);
+    }
+
+    #[test]
+    fn non_finite_history_is_an_error() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut h = on_path(&path, 1.0, 2.0, 0.0);
+        h[3].vx = f64::NAN;
+        let e = f.plan(&h, 0, &mut Plan::new()).unwrap_err();
+        assert!(matches!(e, PlanError::NonFiniteState { index: 3, .. }), "{e}");
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
+        /// Whatever the state (off the path, turned, fast), every plan respects the limits.
+        #[test]
+        fn every_plan_respects_the_limits(
+            s in 0.0..17.0f64,
+            lateral in -1.0..1.0f64,
+            heading in -1.0..1.0f64,
+            v in 0.0..5.0f64,
+            speed in 0.5..5.5f64,
+            replans in 1usize..4,
+        ) {
+            let path = figure8();
+            let mut f = follower(path.clone(), speed);
+            let mut hist = on_path(&path, s, v, heading);
+            for st in hist.iter_mut() {
+                st.x -= lateral * st.theta.sin();
+                st.y += lateral * st.theta.cos();
+            }
+            let cfg = OptimizerConfig::defaults();
+            let kappa_max = cfg.limits.kappa_max();
+            let mut plan = Plan::new();
+            for k in 0..replans {
+                f.plan(&hist, 1_000_000_000 + k as u64 * TAU_NS, &mut plan).unwrap();
+                prop_assert_eq!(plan.controls.len(), 20);
+                prop_assert_eq!(plan.predicted.len(), 20);
+                prop_assert!(plan.cost.is_finite() && plan.iterations >= 1);
+                for c in &plan.controls {
+                    prop_assert!(c.v >= cfg.follow.v_min_mps && c.v <= cfg.limits.v_max_mps, "{:?}", c);
+                    prop_assert!(c.omega.abs() <= c.v.abs() * kappa_max + 1e-12, "{:?}", c);
+                }
+                hist.copy_within(1.., 0);
+                hist[HISTORY - 1] = plan.predicted[0];
+            }
+        }
+    }
+}

@@ -369,3 +369,140 @@ pub fn shift_params(params: &mut [f64], k: usize) {
         params[2 * i + 1] = lq;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_learn::model::KinematicBicycle;
+    use fkd_learn::onnx_export::random_mlp;
+    use fkd_learn::onnx_model::MlpFkd;
+    use proptest::prelude::*;
+
+    /// Every predicted state component and the parameters: a Jacobian of everything the model outputs.
+    struct AllStates;
+    impl Objective for AllStates {
+        fn rows(&self, n: usize) -> usize {
+            8 * n
+        }
+        fn residuals(&self, params: &[f64], _c: &[Control], states: &[State], out: &mut [f64]) {
+            for (i, s) in states.iter().enumerate() {
+                out[8 * i..8 * i + 6].copy_from_slice(&s.to_array());
+                out[8 * i + 6] = params[2 * i];
+                out[8 * i + 7] = params[2 * i + 1];
+            }
+        }
+    }
+
+    const MAP: Mapping = Mapping { v_min: -1.0, v_max: 6.0, kappa_max: 1.68 };
+
+    /// The batched forward-difference Jacobian and central differences from single rollouts.
+    fn both(
+        model: Box<dyn ForwardModel + Send>,
+        s0: State,
+        params: &[f64],
+        h_fd: f64,
+        h_cd: f64,
+    ) -> (DMatrix<f64>, DMatrix<f64>) {
+        let n = params.len() / 2;
+        let mut e = Engine::new(model, 8);
+        e.history = [[s0; HISTORY]];
+        let j_fd = e.jacobian(&AllStates, &MAP, n, params, h_fd).unwrap();
+        let rows = AllStates.rows(n);
+        let mut j_cd = DMatrix::zeros(rows, 2 * n);
+        let mut r = vec![vec![0.0; rows]; 2];
+        let mut pp = params.to_vec();
+        for j in 0..2 * n {
+            for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
+                pp.copy_from_slice(params);
+                pp[j] += sign * h_cd;
+                e.begin();
+                e.evaluate(&AllStates, &MAP, n, &pp, 10).unwrap();
+                r[k].copy_from_slice(&e.last_res[..rows]);
+            }
+            for i in 0..rows {
+                j_cd[(i, j)] = (r[0][i] - r[1][i]) / (2.0 * h_cd);
+            }
+        }
+        (j_fd, j_cd)
+    }
+
+    /// Largest column error relative to the column's size (plus a floor for columns that are ~0).
+    fn worst_column_error(a: &DMatrix<f64>, b: &DMatrix<f64>, floor: f64) -> f64 {
+        (0..a.ncols())
+            .map(|j| {
+                let (ca, cb) = (a.column(j), b.column(j));
+                (ca - cb).amax() / (cb.amax() + floor)
+            })
+            .fold(0.0, f64::max)
+    }
+
+    fn state_strategy() -> impl Strategy<Value = State> {
+        (-5.0..5.0f64, -5.0..5.0f64, -4.0..4.0f64, 0.0..4.0f64, -0.3..0.3f64, -1.5..1.5f64)
+            .prop_map(|(x, y, theta, vx, vy, omega)| State { x, y, theta, vx, vy, omega })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(24))]
+
+        #[test]
+        fn batched_jacobian_matches_central_differences_on_the_bicycle(
+            s0 in state_strategy(),
+            params in proptest::collection::vec(-2.0..2.0f64, 40),
+        ) {
+            let m = Box::new(KinematicBicycle::new(0.05, 0.324, 0.499));
+            let (fd, cd) = both(m, s0, &params, 1e-6, 1e-5);
+            // f64 model, smooth in the parameters: forward differences agree to O(h) — a column out of
+            // place, or a candidate rolled from the wrong controls, is off by O(1).
+            let err = worst_column_error(&fd, &cd, 1e-3);
+            prop_assert!(err < 1e-3, "relative column error {err}");
+            // The perturbation of step j's controls cannot move the states before step j (causality).
+            for j in 0..40 {
+                for i in 0..(j / 2) {
+                    for c in 0..6 {
+                        prop_assert!(fd[(8 * i + c, j)] == 0.0, "state {i} depends on the controls of step {}", j / 2);
+                    }
+                }
+            }
+        }
+
+        #[test]
+        fn batched_jacobian_matches_central_differences_on_a_random_mlp(
+            s0 in state_strategy(),
+            params in proptest::collection::vec(-1.5..1.5f64, 30),
+            seed in 0u64..1000,
+        ) {
+            let w = random_mlp(&[80, 64, 64, 60], seed);
+            let m = Box::new(MlpFkd::new(w, 0.05).unwrap());
+            // 15 steps: two chained model calls. The MLP runs in f32 and is piecewise linear (ReLU): with the
+            // solver's step (1e-3) forward and central differences agree to a few percent of a column
+            // unless a unit switches inside the step.
+            let (fd, cd) = both(m, s0, &params, 1e-3, 1e-3);
+            let err = worst_column_error(&fd, &cd, 1e-2);
+            prop_assert!(err < 0.1, "relative column error {err}");
+        }
+    }
+
+    #[test]
+    fn mapping_round_trips_and_respects_the_limits() {
+        for &(p, q) in &[(0.0, 0.0), (1.3, -0.7), (-2.5, 2.9), (-0.2, 0.1)] {
+            let c = MAP.control(p, q);
+            assert!(c.v > MAP.v_min && c.v < MAP.v_max && c.omega.abs() < c.v.abs() * MAP.kappa_max + 1e-12);
+            let (p2, q2) = MAP.params(c, 10.0);
+            assert!((p - p2).abs() < 1e-9 && (q - q2).abs() < 1e-9, "{p} {q} -> {p2} {q2}");
+        }
+        let (p, q) = MAP.params(Control { v: 100.0, omega: -100.0 }, 3.0);
+        assert!(p == 3.0 && q == -3.0);
+    }
+
+    #[test]
+    fn shift_drops_the_past_and_pads_with_the_last_control() {
+        let mut p: Vec<f64> = (0..10).map(f64::from).collect(); // 5 pairs (0,1) (2,3) ... (8,9)
+        shift_params(&mut p, 2);
+        assert_eq!(p, [4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0]);
+        let mut p: Vec<f64> = (0..10).map(f64::from).collect();
+        shift_params(&mut p, 0);
+        assert_eq!(p, (0..10).map(f64::from).collect::<Vec<_>>());
+        shift_params(&mut p, 7);
+        assert_eq!(p, [8.0, 9.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0]);
+    }
+}

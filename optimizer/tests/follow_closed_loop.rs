@@ -1,0 +1,70 @@
+//! Closed loop: the simulated plant (fkd-sim behind the executor's mapping) driven by `PathFollower` around
+//! the shipped figure 8.
+
+mod common;
+
+use common::*;
+use fkd_common::geometry::distance_to_polyline;
+use fkd_learn::model::KinematicBicycle;
+use fkd_optimizer::{OptimizerConfig, PathFollower, SimOracle};
+
+/// Max and mean distance to the path of the states after `settle` periods.
+fn deviation(tr: &Trace, path: &fkd_common::geometry::Path, settle: usize) -> (f64, f64) {
+    let pts = path.points();
+    let d: Vec<f64> = tr.states[settle..].iter().map(|s| distance_to_polyline((s.x, s.y), &pts, path.closed)).collect();
+    (d.iter().cloned().fold(0.0, f64::max), d.iter().sum::<f64>() / d.len() as f64)
+}
+
+fn follow_with_bicycle(speed: f64, laps: f64) -> (f64, f64, f64) {
+    let path = figure8();
+    let (x0, y0, h0, _) = path.at(0.0);
+    let mut car = car_at(x0, y0, h0);
+    let cfg = OptimizerConfig::defaults();
+    let model = KinematicBicycle::new(TAU, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+    let mut f = PathFollower::new(Box::new(model), path.clone(), speed, &cfg).unwrap();
+    let steps = (laps * path.length / speed / TAU) as usize;
+    let tr = run(&mut f, &mut car, steps, 1);
+    let (max, mean) = deviation(&tr, &path, (3.0 / TAU) as usize);
+    let progress = f.located().unwrap().progress;
+    let it = tr.iterations.iter().map(|&i| i as f64).sum::<f64>() / tr.iterations.len() as f64;
+    eprintln!(
+        "bicycle model, {speed} m/s: max deviation {max:.3} m, mean {mean:.3} m after 3 s; progress {progress:.1} m \
+         of {:.1}; mean iterations {it:.2}",
+        laps * path.length
+    );
+    // It went round (the localizer kept to its branch through the crossing, twice per lap).
+    assert!(progress > 0.9 * laps * path.length, "progress {progress}");
+    (max, mean, it)
+}
+
+#[test]
+fn bicycle_model_follows_the_figure8_at_2_mps() {
+    let (max, mean, _) = follow_with_bicycle(2.0, 1.1);
+    assert!(max < 0.15, "max deviation {max}");
+    assert!(mean < 0.05, "mean deviation {mean}");
+}
+
+#[test]
+fn bicycle_model_follows_the_figure8_at_1_mps() {
+    let (max, mean, _) = follow_with_bicycle(1.0, 0.6);
+    assert!(max < 0.1, "max deviation {max}");
+    assert!(mean < 0.03, "mean deviation {mean}");
+}
+
+#[test]
+fn oracle_model_follows_the_figure8() {
+    // The oracle simulates the plant at 1 kHz per candidate (41 × 1000 steps per Jacobian): in a debug
+    // build keep the run short.
+    let (secs, iters) = if cfg!(debug_assertions) { (6.0, 2) } else { (12.0, 8) };
+    let path = figure8();
+    let (x0, y0, h0, _) = path.at(0.0);
+    let mut car = car_at(x0, y0, h0);
+    let mut cfg = OptimizerConfig::defaults();
+    cfg.solver.max_iterations = iters;
+    let oracle = SimOracle::from_config(&fkd_common::config::ConfigFile::builtin(), TAU).unwrap();
+    let mut f = PathFollower::new(Box::new(oracle), path.clone(), 2.0, &cfg).unwrap();
+    let tr = run(&mut f, &mut car, (secs / TAU) as usize, 2);
+    let (max, mean) = deviation(&tr, &path, (3.0 / TAU) as usize);
+    eprintln!("oracle model, 2 m/s, {secs} s: max deviation {max:.3} m, mean {mean:.3} m after 3 s");
+    assert!(max < 0.1 && mean < 0.03, "max deviation {max}, mean {mean}");
+}
