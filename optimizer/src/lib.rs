@@ -6,11 +6,13 @@
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
 pub mod config;
+pub mod connect;
 pub mod follow;
 pub mod nls;
 pub mod oracle;
 
 pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+pub use connect::{Connector, Goal};
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
 pub use follow::PathFollower;
 pub use oracle::{SimCar, SimOracle};

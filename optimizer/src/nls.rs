@@ -442,7 +442,7 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig::with_cases(24))]
+        #![proptest_config(ProptestConfig::with_cases(32))]
 
         #[test]
         fn batched_jacobian_matches_central_differences_on_the_bicycle(
@@ -474,11 +474,17 @@ mod tests {
             let w = random_mlp(&[80, 64, 64, 60], seed);
             let m = Box::new(MlpFkd::new(w, 0.05).unwrap());
             // 15 steps: two chained model calls. The MLP runs in f32 and is piecewise linear (ReLU): with the
-            // solver's step (1e-3) forward and central differences agree to a few percent of a column
-            // unless a unit switches inside the step.
+            // solver's step (1e-3) forward and central differences agree to a few percent, except in the
+            // columns where a unit switches inside the step. A column out of place or a candidate rolled
+            // from the wrong controls is off by O(1) everywhere. (Measured over 30 random MLPs: the relative
+            // Frobenius error has median 0.13 %, 90th percentile 0.16 %, max 5.5 %.)
             let (fd, cd) = both(m, s0, &params, 1e-3, 1e-3);
-            let err = worst_column_error(&fd, &cd, 1e-2);
-            prop_assert!(err < 0.1, "relative column error {err}");
+            let rel = (&fd - &cd).norm() / (cd.norm() + 1e-9);
+            prop_assert!(rel < 0.15, "relative Frobenius error {rel}");
+            let bad = (0..fd.ncols())
+                .filter(|&j| worst_column_error(&fd.columns(j, 1).into_owned(), &cd.columns(j, 1).into_owned(), 1e-2) > 0.05)
+                .count();
+            prop_assert!(bad * 10 <= fd.ncols(), "{bad} of {} columns off by more than 5 %", fd.ncols());
         }
     }
 

@@ -53,14 +53,12 @@ fn bicycle_model_follows_the_figure8_at_1_mps() {
 
 #[test]
 fn oracle_model_follows_the_figure8() {
-    // The oracle simulates the plant at 1 kHz per candidate (41 × 1000 steps per Jacobian): in a debug
-    // build keep the run short.
-    let (secs, iters) = if cfg!(debug_assertions) { (6.0, 2) } else { (12.0, 8) };
+    // The oracle simulates the plant at 1 kHz per candidate (41 × 1000 plant steps per Jacobian).
+    let secs = 12.0;
     let path = figure8();
     let (x0, y0, h0, _) = path.at(0.0);
     let mut car = car_at(x0, y0, h0);
-    let mut cfg = OptimizerConfig::defaults();
-    cfg.solver.max_iterations = iters;
+    let cfg = OptimizerConfig::defaults();
     let oracle = SimOracle::from_config(&fkd_common::config::ConfigFile::builtin(), TAU).unwrap();
     let mut f = PathFollower::new(Box::new(oracle), path.clone(), 2.0, &cfg).unwrap();
     let tr = run(&mut f, &mut car, (secs / TAU) as usize, 2);
