@@ -6,11 +6,22 @@
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
 pub mod baselines;
+pub mod config;
+pub mod connect;
+pub mod controller;
+pub mod follow;
 pub mod history;
+pub mod nls;
+pub mod oracle;
 pub mod plan_message;
 pub mod reference;
+pub mod runner;
 
+pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+pub use connect::{Connector, Goal};
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
+pub use follow::PathFollower;
+pub use oracle::{SimCar, SimOracle};
 
 use fkd_common::{Control, State, MAX_STEPS};
 

@@ -1,0 +1,460 @@
+//! Path following (paper eq. 7): [`PathFollower`].
+//!
+//! Each plan: the newest state ξ is localized on the path with the progress-aware [`Localizer`] (its search
+//! window around the last progress keeps the car on its branch where a figure 8 crosses itself); the
+//! reference x*₁…x*ₙ is taken along the path from ξ's progress at the desired speed (the path's own speed
+//! column when it has one), `n = horizon_s / τ` (1 s → 20 steps); and
+//!
+//! ```text
+//! min_u Σᵢ w_pos² ‖(x*ᵢ, y*ᵢ) − (x̂ᵢ, ŷᵢ)‖² + w_head² (θ*ᵢ − θ̂ᵢ)² + w_speed² (v*ᵢ − v̂xᵢ)²
+//!         + w_dv² (vᵢ − vᵢ₋₁)² + w_dω² (ωᵢ − ωᵢ₋₁)² + w_reg² ‖(pᵢ, qᵢ)‖²
+//! ```
+//!
+//! over the reparametrized controls (see [`crate::nls`]; `v ∈ (v_min, v_max)`, `|ω| < |v| tan δ_max / L`).
+//! The position term is the paper's; the heading term makes the car arrive along the path (not only on it);
+//! the small speed term lets a model that predicts the speed lag (FKD, the oracle) ask for it early; the
+//! smoothness terms (with `v₀, ω₀` = ξ's measured `vx, ω`) damp bang-bang plans the servo and the ESC
+//! cannot follow. Reference headings are unwrapped along the path from ξ's continuous heading, so they never
+//! jump by 2π.
+//!
+//! **Warm start**: the previous plan's parameters shifted by the elapsed steps
+//! `k = round((t_origin − t_prev) / τ)`, padded with its last control. **Cold start** (first plan, after
+//! [`Planner::reset`], or `k ≥ n`): the reference speed and `ω = v κ(s)` of the path's curvature.
+
+use fkd_common::geometry::{Localizer, Located, Path};
+use fkd_common::{Control, State, MAX_STEPS};
+
+use crate::config::{FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+use crate::nls::{shift_params, Engine, Mapping, Objective, Solved};
+use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
+
+/// Residual rows per step of the following objective.
+const ROWS: usize = 8;
+
+/// One reference state: where the car should be after step `i`.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RefPoint {
+    pub x: f64,
+    pub y: f64,
+    /// Continuous (unwrapped consistently with the car's heading).
+    pub theta: f64,
+    pub v: f64,
+    /// Progress along the path [m] (laps included) and the path's curvature there.
+    pub progress: f64,
+    pub kappa: f64,
+}
+
+/// The path's speed at arc length `s` (interpolated), when the path has a speed column.
+pub fn path_speed_at(path: &Path, s: f64) -> Option<f64> {
+    let v = path.speed.as_ref()?;
+    let m = v.len();
+    let s = if path.closed { s.rem_euclid(path.length) } else { s.clamp(0.0, path.s[m - 1]) };
+    let f = s / path.step;
+    let i = (f.floor() as usize).min(m - 1);
+    let j = if path.closed { (i + 1) % m } else { (i + 1).min(m - 1) };
+    let t = f - i as f64;
+    Some(v[i] + t * (v[j] - v[i]))
+}
+
+fn wrap(a: f64) -> f64 {
+    let two_pi = 2.0 * std::f64::consts::PI;
+    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
+}
+
+/// The reference x*₁…x*ₙ from progress `progress` (the car's, heading `theta_car`) at `speed` (or the
+/// path's speed column), one point per τ. On an open path the reference stops at the end (speed 0).
+pub fn build_reference(path: &Path, progress: f64, theta_car: f64, speed: f64, tau: f64, out: &mut [RefPoint]) {
+    let end = path.s[path.len() - 1];
+    let mut s = progress;
+    let (_, _, mut h_prev, _) = path.at(s);
+    let mut theta = theta_car + wrap(h_prev - theta_car);
+    for r in out.iter_mut() {
+        let mut v = path_speed_at(path, s).unwrap_or(speed);
+        if !path.closed && s >= end {
+            v = 0.0;
+        }
+        s += v * tau;
+        if !path.closed {
+            s = s.min(end);
+        }
+        let (x, y, h, kappa) = path.at(s);
+        theta += wrap(h - h_prev);
+        h_prev = h;
+        *r = RefPoint { x, y, theta, v, progress: s, kappa };
+    }
+}
+
+struct FollowObjective<'a> {
+    reference: &'a [RefPoint],
+    v0: f64,
+    w0: f64,
+    cfg: &'a FollowConfig,
+}
+
+impl Objective for FollowObjective<'_> {
+    fn rows(&self, n: usize) -> usize {
+        ROWS * n
+    }
+
+    fn residuals(&self, params: &[f64], controls: &[Control], states: &[State], out: &mut [f64]) {
+        let c = self.cfg;
+        let (mut vp, mut wp) = (self.v0, self.w0);
+        for (i, ((s, r), u)) in states.iter().zip(self.reference).zip(controls).enumerate() {
+            let o = &mut out[ROWS * i..ROWS * (i + 1)];
+            o[0] = c.w_position * (r.x - s.x);
+            o[1] = c.w_position * (r.y - s.y);
+            o[2] = c.w_heading * (r.theta - s.theta);
+            o[3] = c.w_speed * (r.v - s.vx);
+            o[4] = c.w_dv * (u.v - vp);
+            o[5] = c.w_domega * (u.omega - wp);
+            o[6] = c.w_reg * params[2 * i];
+            o[7] = c.w_reg * params[2 * i + 1];
+            vp = u.v;
+            wp = u.omega;
+        }
+    }
+}
+
+/// The paper's path follower over any [`ForwardModel`].
+pub struct PathFollower {
+    engine: Engine,
+    path: Path,
+    localizer: Localizer,
+    speed_mps: f64,
+    cfg: FollowConfig,
+    solver: SolverConfig,
+    map: Mapping,
+    n: usize,
+    tau_s: f64,
+    reference: Vec<RefPoint>,
+    params: Vec<f64>,
+    prev_t_ns: Option<u64>,
+    located: Option<Located>,
+    last: Option<Solved>,
+    name: String,
+}
+
+impl PathFollower {
+    /// A follower of `path` at `speed_mps` (used where the path has no speed column) with `model`, configured
+    /// by `cfg` (`[optimizer.limits]`, `[optimizer.solver]`, `[optimizer.follow]`).
+    pub fn new(
+        model: Box<dyn ForwardModel + Send>,
+        path: Path,
+        speed_mps: f64,
+        cfg: &OptimizerConfig,
+    ) -> Result<Self, PlanError> {
+        cfg.validate().map_err(|e| PlanError::Config(e.to_string()))?;
+        Self::with_parts(model, path, speed_mps, cfg.follow, cfg.solver, cfg.limits)
+    }
+
+    pub fn with_parts(
+        model: Box<dyn ForwardModel + Send>,
+        path: Path,
+        speed_mps: f64,
+        cfg: FollowConfig,
+        solver: SolverConfig,
+        limits: LimitsConfig,
+    ) -> Result<Self, PlanError> {
+        if !(speed_mps.is_finite() && speed_mps > cfg.v_min_mps && speed_mps < limits.v_max_mps) {
+            return Err(PlanError::Config(format!(
+                "desired speed {speed_mps} m/s: expected optimizer.follow.v_min_mps ({}) < speed < \
+                 optimizer.limits.v_max_mps ({})",
+                cfg.v_min_mps, limits.v_max_mps
+            )));
+        }
+        if path.len() < 2 {
+            return Err(PlanError::Config("the path has fewer than 2 points".into()));
+        }
+        let tau_s = model.tau_s();
+        let n = ((cfg.horizon_s / tau_s).round() as usize).clamp(1, MAX_STEPS);
+        let name = format!("optim-{}", model.name());
+        Ok(Self {
+            engine: Engine::new(model, ROWS),
+            localizer: Localizer::new(cfg.localizer_back_m, cfg.localizer_ahead_m),
+            path,
+            speed_mps,
+            map: Mapping { v_min: cfg.v_min_mps, v_max: limits.v_max_mps, kappa_max: limits.kappa_max() },
+            cfg,
+            solver,
+            n,
+            tau_s,
+            reference: vec![RefPoint::default(); n],
+            params: vec![0.0; 2 * n],
+            prev_t_ns: None,
+            located: None,
+            last: None,
+            name,
+        })
+    }
+
+    /// Changes the desired speed (paths without a speed column).
+    pub fn set_speed(&mut self, speed_mps: f64) {
+        self.speed_mps = speed_mps;
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Steps in the horizon.
+    pub fn horizon_steps(&self) -> usize {
+        self.n
+    }
+
+    /// The reference of the last plan.
+    pub fn reference(&self) -> &[RefPoint] {
+        &self.reference
+    }
+
+    /// Where the last plan's origin state was on the path.
+    pub fn located(&self) -> Option<Located> {
+        self.located
+    }
+
+    /// Statistics of the last solve.
+    pub fn last_solve(&self) -> Option<Solved> {
+        self.last
+    }
+
+    /// The parameters the next plan starts from (after a plan: its solution).
+    pub fn params(&self) -> &[f64] {
+        &self.params
+    }
+
+    /// The warm start for a plan at `t_origin_ns`: true if the previous plan was shifted into `params`.
+    fn warm_start(&mut self, t_origin_ns: u64) -> bool {
+        let Some(prev) = self.prev_t_ns else { return false };
+        if t_origin_ns < prev {
+            return false;
+        }
+        let tau_ns = self.tau_s * 1e9;
+        let k = ((t_origin_ns - prev) as f64 / tau_ns).round() as usize;
+        if k >= self.n {
+            return false;
+        }
+        shift_params(&mut self.params, k);
+        let clip = self.solver.param_clip;
+        for p in self.params.iter_mut() {
+            *p = p.clamp(-clip, clip);
+        }
+        true
+    }
+
+    fn cold_start(&mut self) {
+        for (i, r) in self.reference.iter().enumerate() {
+            let v = r.v.max(self.cfg.v_min_mps + 0.1 * (self.map.v_max - self.cfg.v_min_mps));
+            let (p, q) = self.map.params(Control { v, omega: v * r.kappa }, self.solver.param_clip);
+            self.params[2 * i] = p;
+            self.params[2 * i + 1] = q;
+        }
+    }
+}
+
+impl Planner for PathFollower {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn tau_s(&self) -> f64 {
+        self.tau_s
+    }
+
+    fn plan(&mut self, history: &[State; HISTORY], t_origin_ns: u64, out: &mut Plan) -> Result<(), PlanError> {
+        out.clear();
+        check_history(history)?;
+        let xi = history[HISTORY - 1];
+        let loc = self.localizer.locate(&self.path, xi.x, xi.y, xi.theta);
+        self.located = Some(loc);
+        build_reference(&self.path, loc.progress, xi.theta, self.speed_mps, self.tau_s, &mut self.reference);
+        if !self.warm_start(t_origin_ns) {
+            self.cold_start();
+        }
+        self.engine.history[0] = *history;
+        let obj = FollowObjective { reference: &self.reference, v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
+        let n = self.n;
+        let solved = match self.engine.solve(&obj, self.map, n, &self.params, &self.solver) {
+            Ok(s) => s,
+            Err(e) => {
+                self.prev_t_ns = None;
+                return Err(e);
+            }
+        };
+        let e = &self.engine;
+        if !(e.best_controls[..n].iter().all(Control::is_finite) && e.best_states[..n].iter().all(State::is_finite)) {
+            self.prev_t_ns = None;
+            return Err(PlanError::NonFinitePlan("the best plan has a non-finite control or state".into()));
+        }
+        self.params.copy_from_slice(&e.best_params[..2 * n]);
+        self.prev_t_ns = Some(t_origin_ns);
+        self.last = Some(solved);
+        out.controls.extend_from_slice(&e.best_controls[..n]);
+        out.predicted.extend_from_slice(&e.best_states[..n]);
+        out.cost = solved.cost;
+        out.iterations = solved.iterations;
+        out.status = solved.status;
+        Ok(())
+    }
+
+    fn reset(&mut self) {
+        self.localizer = Localizer::new(self.cfg.localizer_back_m, self.cfg.localizer_ahead_m);
+        self.prev_t_ns = None;
+        self.located = None;
+        self.last = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_learn::model::KinematicBicycle;
+    use proptest::prelude::*;
+
+    const TAU_NS: u64 = 50_000_000;
+
+    fn figure8() -> Path {
+        let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../paths/figure8.csv");
+        Path::from_csv(&p, 0.05).unwrap()
+    }
+
+    fn follower(path: Path, speed: f64) -> PathFollower {
+        let cfg = OptimizerConfig::defaults();
+        let m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+        PathFollower::new(Box::new(m), path, speed, &cfg).unwrap()
+    }
+
+    /// The car exactly on the path at progress `s`, moving along it at `v`.
+    fn on_path(path: &Path, s: f64, v: f64, theta_offset: f64) -> [State; HISTORY] {
+        let mut h = [State::default(); HISTORY];
+        for (k, st) in h.iter_mut().enumerate() {
+            let sk = s - (HISTORY - 1 - k) as f64 * v * 0.05;
+            let (x, y, th, kappa) = path.at(sk);
+            *st = State { x, y, theta: th + theta_offset, vx: v, vy: 0.0, omega: v * kappa };
+        }
+        h
+    }
+
+    #[test]
+    fn the_reference_keeps_to_its_branch_through_the_crossing() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut plan = Plan::new();
+        let (mut last_progress, mut t) = (f64::NEG_INFINITY, 1_000_000_000u64);
+        let mut s = 0.0;
+        let mut crossings = 0;
+        // Two laps, 0.1 m (one τ at 2 m/s) per plan; the car's heading counts whole turns as the estimator's does.
+        while s < 2.0 * path.length {
+            let hist = on_path(&path, s, 2.0, 0.0);
+            f.plan(&hist, t, &mut plan).unwrap();
+            let loc = f.located().unwrap();
+            assert!(loc.progress > last_progress && (loc.progress - s).abs() < 0.05, "s {s}: located {loc:?}");
+            last_progress = loc.progress;
+            let theta = hist[HISTORY - 1].theta;
+            let r = f.reference();
+            assert!((r[0].theta - theta).abs() < 0.1, "s {s}: reference heading {} vs car {theta}", r[0].theta);
+            for (i, p) in r.iter().enumerate() {
+                let expect = loc.progress + 2.0 * 0.05 * (i + 1) as f64;
+                assert!((p.progress - expect).abs() < 1e-9, "s {s}: point {i} at progress {}", p.progress);
+                let (x, y, _, _) = path.at(expect);
+                assert!((p.x - x).abs() < 1e-9 && (p.y - y).abs() < 1e-9);
+                if i > 0 {
+                    assert!((p.theta - r[i - 1].theta).abs() < 0.1, "heading jump at s {s}, point {i}");
+                }
+            }
+            if (hist[HISTORY - 1].x.hypot(hist[HISTORY - 1].y)) < 0.05 {
+                crossings += 1;
+            }
+            s += 0.1;
+            t += TAU_NS * 2;
+        }
+        assert!(crossings >= 4, "{crossings} plans at the crossing");
+    }
+
+    #[test]
+    fn the_speed_column_sets_the_reference_speed() {
+        let text = "# closed\nx,y,v\n0,0,1\n4,0,3\n4,4,3\n0,4,1\n";
+        let path = Path::parse(text, "sq", 0.05).unwrap();
+        let mut r = [RefPoint::default(); 3];
+        build_reference(&path, 2.0, 0.0, 9.0, 0.05, &mut r);
+        assert!((r[0].v - 2.0).abs() < 1e-6, "{:?}", r[0]);
+        assert!((r[0].progress - (2.0 + 2.0 * 0.05)).abs() < 1e-6);
+        // An open path: the reference stops at the end.
+        let path = Path::parse("x,y\n0,0\n1,0\n2,0\n", "line", 0.05).unwrap();
+        let mut r = [RefPoint::default(); 20];
+        build_reference(&path, 1.9, 0.0, 1.0, 0.05, &mut r);
+        assert!((r[19].x - 2.0).abs() < 1e-9 && r[19].v == 0.0);
+    }
+
+    #[test]
+    fn the_warm_start_is_the_last_plan_shifted_by_the_elapsed_steps() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut plan = Plan::new();
+        let t0 = 5_000_000_000u64;
+        f.plan(&on_path(&path, 1.0, 2.0, 0.0), t0, &mut plan).unwrap();
+        let solved = f.params().to_vec();
+        // 3 steps later (2.9 τ rounds to 3).
+        assert!(f.warm_start(t0 + 3 * TAU_NS - TAU_NS / 10));
+        let n = f.horizon_steps();
+        let w = f.params();
+        assert_eq!(&w[..2 * (n - 3)], &solved[6..]);
+        for i in n - 3..n {
+            assert_eq!(&w[2 * i..2 * i + 2], &solved[2 * n - 2..]);
+        }
+        // Too late (a whole horizon) or going back in time: cold start.
+        assert!(!f.warm_start(t0 + 3 * TAU_NS + n as u64 * TAU_NS));
+        f.prev_t_ns = Some(t0);
+        assert!(!f.warm_start(t0 - 1));
+        // A cold start asks for the reference speed and the path's curvature.
+        f.cold_start();
+        let c = f.map.control(f.params()[0], f.params()[1]);
+        assert!((c.v - f.reference()[0].v).abs() < 1e-6 && (c.omega - c.v * f.reference()[0].kappa).abs() < 1e-6);
+    }
+
+    #[test]
+    fn non_finite_history_is_an_error() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut h = on_path(&path, 1.0, 2.0, 0.0);
+        h[3].vx = f64::NAN;
+        let e = f.plan(&h, 0, &mut Plan::new()).unwrap_err();
+        assert!(matches!(e, PlanError::NonFiniteState { index: 3, .. }), "{e}");
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(32))]
+
+        /// Whatever the state (off the path, turned, fast), every plan respects the limits.
+        #[test]
+        fn every_plan_respects_the_limits(
+            s in 0.0..17.0f64,
+            lateral in -1.0..1.0f64,
+            heading in -1.0..1.0f64,
+            v in 0.0..5.0f64,
+            speed in 0.5..5.5f64,
+            replans in 1usize..4,
+        ) {
+            let path = figure8();
+            let mut f = follower(path.clone(), speed);
+            let mut hist = on_path(&path, s, v, heading);
+            for st in hist.iter_mut() {
+                st.x -= lateral * st.theta.sin();
+                st.y += lateral * st.theta.cos();
+            }
+            let cfg = OptimizerConfig::defaults();
+            let kappa_max = cfg.limits.kappa_max();
+            let mut plan = Plan::new();
+            for k in 0..replans {
+                f.plan(&hist, 1_000_000_000 + k as u64 * TAU_NS, &mut plan).unwrap();
+                prop_assert_eq!(plan.controls.len(), 20);
+                prop_assert_eq!(plan.predicted.len(), 20);
+                prop_assert!(plan.cost.is_finite() && plan.iterations >= 1);
+                for c in &plan.controls {
+                    prop_assert!(c.v >= cfg.follow.v_min_mps && c.v <= cfg.limits.v_max_mps, "{:?}", c);
+                    prop_assert!(c.omega.abs() <= c.v.abs() * kappa_max + 1e-12, "{:?}", c);
+                }
+                hist.copy_within(1.., 0);
+                hist[HISTORY - 1] = plan.predicted[0];
+            }
+        }
+    }
+}
