@@ -6,11 +6,22 @@
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
 
 pub mod baselines;
+pub mod config;
+pub mod connect;
+pub mod controller;
+pub mod follow;
 pub mod history;
+pub mod nls;
+pub mod oracle;
 pub mod plan_message;
 pub mod reference;
+pub mod runner;
 
+pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+pub use connect::{Connector, Goal};
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
+pub use follow::PathFollower;
+pub use oracle::{SimCar, SimOracle};
 
 use fkd_common::{Control, State, MAX_STEPS};
 
@@ -20,11 +31,11 @@ use fkd_common::{Control, State, MAX_STEPS};
 pub enum PlanStatus {
     /// A plan to follow.
     #[default]
-    Ok = 0,
+    Ok = fkd_common::plan_status::CONVERGED,
     /// The solver stopped at its iteration limit; the plan is the best found.
-    MaxIterations = 1,
+    MaxIterations = fkd_common::plan_status::MAX_ITERATIONS,
     /// The task is done (the goal is reached, at rest): the plan holds the car still.
-    Done = 2,
+    Done = fkd_common::plan_status::DONE,
 }
 
 /// A planner's output: controls from the origin state on, the states it expects them to produce, and the
