@@ -1,62 +1,25 @@
 //! Closed-loop runs: a controller follows a path in the planner lockstep for a number of laps, and the run's
 //! lap metrics. What `fkd-lockstep` and the closed-loop tests run; the experiment harness reuses it.
 
-use std::path::{Path as FsPath, PathBuf};
+use std::path::Path as FsPath;
 
 use fkd_common::config::{Calibration, ConfigFile};
 use fkd_common::geometry::{distance_to_polyline, Localizer, Path};
 use fkd_executor::core::ExecutorConfig;
-use fkd_optimizer::baselines::{ControlLimits, IkdConfig, IkdFollower, PurePursuit, PurePursuitConfig};
+use fkd_optimizer::baselines::ControlLimits;
+use fkd_optimizer::controller::Task;
 use fkd_optimizer::Planner;
 
 use crate::lockstep::{start_on_path, Lockstep, LockstepError, LockstepStats, Trace};
 use crate::metrics::{lap_metrics, Pose, RunMetrics};
 
-/// The controllers `fkd-lockstep` and `fkd-eval` can run.
-#[derive(Debug, Clone, PartialEq)]
-pub enum Controller {
-    PurePursuit,
-    /// The IKD follower with this model file.
-    Ikd(PathBuf),
-    /// The paper's optimizer (Optim-FKD) over the learned FKD in this ONNX file.
-    OptimFkd(PathBuf),
-    /// The same optimizer over the kinematic bicycle (the ablation).
-    OptimBicycle,
-    /// The same optimizer over the simulator's own dynamics (the oracle).
-    OptimOracle,
-}
+/// The controllers (the optimizer's factory, `fkd_optimizer::controller`: the same names and planners as the
+/// `fkd-optimizer` process).
+pub use fkd_optimizer::controller::{Controller, ModelKind};
 
-impl Controller {
-    pub fn name(&self) -> &'static str {
-        match self {
-            Controller::PurePursuit => "pure-pursuit",
-            Controller::Ikd(_) => "ikd",
-            Controller::OptimFkd(_) => "optim-fkd",
-            Controller::OptimBicycle => "optim-bicycle",
-            Controller::OptimOracle => "optim-oracle",
-        }
-    }
-
-    /// The controller called `name` ([`Controller::name`]), with the FKD / IKD model files it may need.
-    pub fn parse(name: &str, fkd_model: &FsPath, ikd_model: &FsPath) -> Result<Self, String> {
-        Ok(match name {
-            "pure-pursuit" => Controller::PurePursuit,
-            "ikd" => Controller::Ikd(ikd_model.to_path_buf()),
-            "optim-fkd" => Controller::OptimFkd(fkd_model.to_path_buf()),
-            "optim-bicycle" => Controller::OptimBicycle,
-            "optim-oracle" => Controller::OptimOracle,
-            _ => {
-                return Err(format!(
-                    "unknown controller `{name}`; expected optim-fkd, ikd, pure-pursuit, optim-bicycle or optim-oracle"
-                ))
-            }
-        })
-    }
-
-    /// Whether this is the paper's optimizer over some model.
-    pub fn is_optimizer(&self) -> bool {
-        matches!(self, Controller::OptimFkd(_) | Controller::OptimBicycle | Controller::OptimOracle)
-    }
+/// Whether `c` is the paper's optimizer over some model.
+pub fn is_optimizer(c: &Controller) -> bool {
+    matches!(c, Controller::Optim(_))
 }
 
 /// The control limits of the configured executor and calibration.
@@ -70,29 +33,26 @@ fn plan_err(e: fkd_optimizer::PlanError) -> LockstepError {
     LockstepError::Param(e.to_string())
 }
 
-/// The planner for `controller` following `path` at `speed_mps`, from `[pure_pursuit]` / `[ikd]`.
+/// The planner for `controller` following `path` at `speed_mps` (or the path's speed column), from the
+/// configuration (`[pure_pursuit]`, `[ikd]`, `[optimizer]`, the oracle from `[sim]`).
 pub fn build_planner(
     cfg: &ConfigFile,
     controller: &Controller,
     path: &Path,
     speed_mps: f64,
 ) -> Result<Box<dyn Planner>, LockstepError> {
-    let lim = limits(cfg)?;
-    let ex: ExecutorConfig = cfg.section("executor")?;
-    let tau = 1.0 / ex.rate_hz;
-    Ok(match controller {
-        Controller::PurePursuit => {
-            let pc: PurePursuitConfig = cfg.section("pure_pursuit")?;
-            Box::new(PurePursuit::new(path.clone(), speed_mps, pc, lim, tau).map_err(plan_err)?)
-        }
-        Controller::Ikd(model) => {
-            let ic: IkdConfig = cfg.section("ikd")?;
-            Box::new(IkdFollower::load(model, path.clone(), speed_mps, ic, lim).map_err(plan_err)?)
-        }
-        Controller::OptimFkd(_) | Controller::OptimBicycle | Controller::OptimOracle => {
-            crate::optim::path_follower(cfg, controller, path, speed_mps)?
-        }
-    })
+    let task = Task::Follow { path: path.clone(), speed_mps };
+    fkd_optimizer::controller::build_planner(cfg, controller, &task).map_err(plan_err)
+}
+
+/// The planner for `controller` reaching `(x, y, theta)` at rest (optimal connectivity; optimizers only).
+pub fn build_reach_planner(
+    cfg: &ConfigFile,
+    controller: &Controller,
+    goal: (f64, f64, f64),
+) -> Result<Box<dyn Planner>, LockstepError> {
+    let task = Task::Reach { x: goal.0, y: goal.1, theta: goal.2 };
+    fkd_optimizer::controller::build_planner(cfg, controller, &task).map_err(plan_err)
 }
 
 /// A finished closed-loop run.

@@ -23,7 +23,9 @@ use fkd_common::config::ConfigFile;
 use fkd_common::geometry::Path;
 use serde::Serialize;
 
-use crate::closed_loop::{build_planner, load_path, planner_outcome, run_laps, Controller, LapRun};
+use crate::closed_loop::{
+    build_planner, build_reach_planner, is_optimizer, load_path, planner_outcome, run_laps, Controller, LapRun,
+};
 use crate::lockstep::{Lockstep, LockstepError, Trace};
 use crate::metrics::{quantile, LapMetrics};
 
@@ -84,6 +86,8 @@ pub struct FollowRun {
     pub wall_seconds: f64,
     /// The planner's last error, or why the run could not start.
     pub error: Option<String>,
+    /// Where the trace was written (set by the caller that writes it).
+    pub trace_file: Option<String>,
     /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
     #[serde(skip)]
     pub trace: Vec<[f64; 4]>,
@@ -96,6 +100,8 @@ pub struct FollowSpec {
     pub paths: Vec<PathBuf>,
     pub speeds: Vec<f64>,
     pub laps: usize,
+    /// Laps for a controller by name, in place of `laps` (an expensive one, such as the oracle).
+    pub laps_for: Vec<(String, usize)>,
     /// Runs in parallel (threads).
     pub jobs: usize,
     /// Ground truth kept in the traces [Hz] (of the sim's `truth_hz`).
@@ -173,6 +179,7 @@ pub fn follow_one(
         sim_seconds: 0.0,
         wall_seconds: 0.0,
         error: None,
+        trace_file: None,
         trace: Vec::new(),
     };
     let wall = Instant::now();
@@ -237,7 +244,8 @@ pub fn follow_all(
     }
     Ok(par_map(&jobs, spec.jobs, |(pi, v, c)| {
         let (file, path) = &paths[*pi];
-        let r = follow_one(cfg, c, file, path, *v, spec.laps, spec.trace_hz);
+        let laps = spec.laps_for.iter().find(|(n, _)| n == c.name()).map_or(spec.laps, |&(_, l)| l);
+        let r = follow_one(cfg, c, file, path, *v, laps, spec.trace_hz);
         progress(&r);
         r
     }))
@@ -362,6 +370,7 @@ pub struct ConnectRun {
     pub sim_seconds: f64,
     pub wall_seconds: f64,
     pub error: Option<String>,
+    pub trace_file: Option<String>,
     #[serde(skip)]
     pub trace: Vec<[f64; 4]>,
 }
@@ -373,7 +382,7 @@ fn wrap(a: f64) -> f64 {
 
 /// One connectivity run of `controller` (never an `Err`: failures are in the run).
 pub fn connect_one(cfg: &ConfigFile, spec: &ConnectSpec, controller: &Controller) -> ConnectRun {
-    let method = if controller.is_optimizer() { "connector (eq. 9)" } else { "racing line" };
+    let method = if is_optimizer(controller) { "connector (eq. 9)" } else { "racing line" };
     let mut run = ConnectRun {
         controller: controller.name().into(),
         method: method.into(),
@@ -392,6 +401,7 @@ pub fn connect_one(cfg: &ConfigFile, spec: &ConnectSpec, controller: &Controller
         sim_seconds: 0.0,
         wall_seconds: 0.0,
         error: None,
+        trace_file: None,
         trace: Vec::new(),
     };
     let wall = Instant::now();
@@ -409,8 +419,8 @@ fn connect_run(
     controller: &Controller,
     run: &mut ConnectRun,
 ) -> Result<(), LockstepError> {
-    let planner = if controller.is_optimizer() {
-        crate::optim::connector(cfg, controller, spec.goal)?
+    let planner = if is_optimizer(controller) {
+        build_reach_planner(cfg, controller, spec.goal)?
     } else {
         let line = load_path(&spec.racing_line)?;
         if line.speed.is_none() {

@@ -7,5 +7,4 @@ pub mod export;
 pub mod lockstep;
 pub mod metrics;
 pub mod monitor;
-pub mod optim;
 pub mod teleop;

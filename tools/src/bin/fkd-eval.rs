@@ -77,11 +77,24 @@ struct FollowArgs {
     speeds: Vec<f64>,
     #[arg(long, default_value_t = 5)]
     laps: usize,
+    /// Laps for one controller in place of --laps, as NAME=N (e.g. optim-oracle=1: its solves are slow);
+    /// may be given several times.
+    #[arg(long, value_name = "NAME=N", value_parser = parse_laps_for)]
+    laps_for: Vec<(String, usize)>,
     /// Rate of the written traces [Hz].
     #[arg(long, default_value_t = 20.0)]
     trace_hz: f64,
     #[command(flatten)]
     common: Common,
+}
+
+fn parse_laps_for(s: &str) -> Result<(String, usize), String> {
+    let (n, l) = s.split_once('=').ok_or_else(|| format!("`{s}`: expected NAME=N"))?;
+    let l: usize = l.trim().parse().map_err(|e| format!("`{s}`: N: {e}"))?;
+    if l == 0 {
+        return Err(format!("`{s}`: expected at least 1 lap"));
+    }
+    Ok((n.trim().to_string(), l))
 }
 
 fn parse_pose(s: &str) -> Result<(f64, f64, f64), String> {
@@ -188,6 +201,7 @@ fn follow(a: FollowArgs) -> Res<()> {
         paths: a.paths.clone(),
         speeds: a.speeds.clone(),
         laps: a.laps,
+        laps_for: a.laps_for.clone(),
         jobs: a.common.jobs,
         trace_hz: a.trace_hz,
     };
@@ -195,7 +209,7 @@ fn follow(a: FollowArgs) -> Res<()> {
     let wall = Instant::now();
     let total = spec.paths.len() * spec.speeds.len() * spec.controllers.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let runs = follow_all(&cfg, &spec, &|r| {
+    let mut runs = follow_all(&cfg, &spec, &|r| {
         let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
         let h = r.mean.map_or(String::new(), |m| format!(", Hausdorff {:.3} m", m.hausdorff_m));
         let mut e = std::io::stderr().lock();
@@ -218,8 +232,10 @@ fn follow(a: FollowArgs) -> Res<()> {
     let out = &a.common.out;
     let tdir = out.join("traces").join(&tag);
     std::fs::create_dir_all(&tdir)?;
-    for r in &runs {
-        write(&tdir.join(format!("{}__{}__{}.csv", r.path, r.controller, r.speed_mps)), &trace_csv(&r.trace))?;
+    for r in &mut runs {
+        let f = tdir.join(format!("{}__{}__{}.csv", r.path, r.controller, r.speed_mps));
+        write(&f, &trace_csv(&r.trace))?;
+        r.trace_file = Some(f.strip_prefix(out).unwrap_or(&f).display().to_string());
     }
     let json = serde_json::json!({
         "experiment": "follow",
@@ -228,6 +244,7 @@ fn follow(a: FollowArgs) -> Res<()> {
         "paths": spec.paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "speeds": spec.speeds,
         "laps": spec.laps,
+        "laps_for": spec.laps_for.iter().map(|(n, l)| serde_json::json!({"controller": n, "laps": l})).collect::<Vec<_>>(),
         "traces": tdir.display().to_string(),
         "runs": runs,
     });
@@ -254,7 +271,7 @@ fn connect(a: ConnectArgs) -> Res<()> {
     };
     let tag = a.common.tag.clone().unwrap_or_else(|| "connect".into());
     let wall = Instant::now();
-    let runs = connect_all(&cfg, &spec, &|r| {
+    let mut runs = connect_all(&cfg, &spec, &|r| {
         eprintln!(
             "fkd-eval connect {} ({}): reached {}, time to goal {}, peak {:.2} m/s, final error {:.3} m / {:.3} rad{}",
             r.controller,
@@ -271,8 +288,10 @@ fn connect(a: ConnectArgs) -> Res<()> {
     let out = &a.common.out;
     let tdir = out.join("traces").join(&tag);
     std::fs::create_dir_all(&tdir)?;
-    for r in &runs {
-        write(&tdir.join(format!("{}.csv", r.controller)), &trace_csv(&r.trace))?;
+    for r in &mut runs {
+        let f = tdir.join(format!("{}.csv", r.controller));
+        write(&f, &trace_csv(&r.trace))?;
+        r.trace_file = Some(f.strip_prefix(out).unwrap_or(&f).display().to_string());
     }
     let json = serde_json::json!({
         "experiment": "connect",

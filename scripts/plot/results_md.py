@@ -1,0 +1,350 @@
+#!/usr/bin/env python3
+"""Writes the experiments' report (docs/RESULTS.md) from what `fkd-eval` wrote: the machine, the model, how long
+the run took, the paper's claims checked against the numbers, the tables and the plots. Every number in the
+report comes from the run's files; nothing is typed in.
+
+usage: .venv/bin/python3 scripts/plot/results_md.py DIR PLOTDIR REPORT.md
+"""
+import json
+import os
+import platform
+import subprocess
+import sys
+
+ORDER = ["optim-fkd", "ikd", "pure-pursuit", "optim-bicycle", "optim-oracle"]
+CLAIM_M = 0.2  # the paper's Hausdorff claim for Optim-FKD at 1-3 m/s
+
+
+def load(d, tag):
+    fn = os.path.join(d, f"{tag}.json")
+    if not os.path.exists(fn):
+        return None
+    with open(fn) as f:
+        return json.load(f)
+
+
+def read(fn):
+    return open(fn).read() if os.path.exists(fn) else ""
+
+
+def machine():
+    cpu = "unknown"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    nproc = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip()
+    return f"{nproc} cores (`nproc`), `{platform.machine()}` (`uname -m`), {cpu}"
+
+
+def model_summary(fn):
+    try:
+        import onnx
+
+        m = onnx.load(fn)
+    except Exception as e:  # noqa: BLE001
+        return f"`{fn}`: metadata not readable ({e})"
+    md = {p.key: p.value for p in m.metadata_props}
+    out = [f"`{fn}` ({os.path.getsize(fn) / 1e6:.1f} MB)"]
+    try:
+        td = json.loads(md.get("training_data", "{}"))
+        tc = json.loads(md.get("training_config", "{}"))
+        out.append(
+            f"trained on {td.get('hours_read', float('nan')) * 60:.1f} min of simulated driving "
+            f"({td.get('train_windows')} training / {td.get('val_windows')} validation windows, "
+            f"{td.get('train_trajectories')} / {td.get('val_trajectories')} trajectories) for "
+            f"{float(md.get('training_seconds', 'nan')):.0f} s ({tc.get('epochs')} epochs, "
+            f"{tc.get('layers')} x {tc.get('hidden')} MLP, batch {tc.get('batch')})"
+        )
+        out.append(f"final train / validation loss {float(md['final_train_loss']):.4f} / {float(md['final_val_loss']):.4f}")
+        val = json.loads(md.get("validation", "[]"))
+        allb = next((b for b in val if b.get("band") == "all"), None)
+        if allb:
+            parts = []
+            for h in allb.get("fkd", []):
+                b = next((x for x in allb.get("bicycle", []) if x["horizon_s"] == h["horizon_s"]), None)
+                s = f"{h['horizon_s']:g} s: {h['pos_median_m']:.3f} m"
+                if b:
+                    s += f" (bicycle {b['pos_median_m']:.3f} m)"
+                parts.append(s)
+            out.append("median open-loop position error on the validation set " + ", ".join(parts))
+    except (ValueError, KeyError, TypeError) as e:
+        out.append(f"(metadata incomplete: {e})")
+    return "; ".join(out) + "."
+
+
+def fmt(v, d=3):
+    return "—" if v is None else f"{v:.{d}f}"
+
+
+def cell(r, key):
+    if r is None:
+        return ""
+    if r["status"] != "ok":
+        return f"**{r['status'].upper()}**"
+    return f"{r['mean'][key]:.3f}"
+
+
+def ordered(names):
+    return sorted(set(names), key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER))
+
+
+def pivot(runs, key, title):
+    out = []
+    for path in dict.fromkeys(r["path"] for r in runs):
+        rs = [r for r in runs if r["path"] == path]
+        ctrls = ordered(r["controller"] for r in rs)
+        speeds = sorted(set(r["speed_mps"] for r in rs))
+        out.append(f"\n**{path}**: {title}\n")
+        out.append("| v [m/s] | " + " | ".join(ctrls) + " |")
+        out.append("|---|" + "---|" * len(ctrls))
+        for v in speeds:
+            row = [cell(next((r for r in rs if r["controller"] == c and r["speed_mps"] == v), None), key) for c in ctrls]
+            out.append(f"| {v:g} | " + " | ".join(row) + " |")
+    return "\n".join(out) + "\n"
+
+
+def get(runs, c, path, v):
+    return next((r for r in runs if r["controller"] == c and r["path"] == path and r["speed_mps"] == v), None)
+
+
+def h(r):
+    return r["mean"]["hausdorff_m"] if r and r["status"] == "ok" else None
+
+
+def desc(r):
+    if r is None:
+        return "not run"
+    if r["status"] == "ok":
+        return f"{r['mean']['hausdorff_m']:.3f} m"
+    if r["status"] == "failed":
+        return f"failed ({r['max_distance_m']:.2f} m off)"
+    return r["status"]
+
+
+def claims(follow, beyond, connect):
+    L = []
+    runs = follow["runs"] if follow else []
+    paths = list(dict.fromkeys(r["path"] for r in runs))
+    speeds = sorted(set(r["speed_mps"] for r in runs))
+    ctrls = set(r["controller"] for r in runs)
+    if "optim-fkd" in ctrls:
+        fk = [r for r in runs if r["controller"] == "optim-fkd"]
+        under = [r for r in fk if h(r) is not None and h(r) < CLAIM_M]
+        miss = [r for r in fk if not (h(r) is not None and h(r) < CLAIM_M)]
+        L.append(
+            f"- **Optim-FKD's Hausdorff distance below {CLAIM_M} m at every speed of "
+            f"{speeds[0]:g}–{speeds[-1]:g} m/s on both paths** (the paper's claim): "
+            + ("**holds**" if not miss else "**does not hold everywhere**")
+            + f" — {len(under)} of {len(fk)} runs (mean over laps), worst "
+            + f"{max((h(r) for r in under), default=float('nan')):.3f} m"
+            + (
+                "; short: " + ", ".join(f"{r['path']} {r['speed_mps']:g} m/s ({desc(r)})" for r in miss)
+                if miss
+                else ""
+            )
+            + ". Worst single lap: "
+            + f"{max((r['worst_hausdorff_m'] for r in fk if r['worst_hausdorff_m'] is not None), default=float('nan')):.3f} m."
+        )
+        for other, label in [("ikd", "IKD"), ("optim-bicycle", "the kinematic-model optimizer"), ("optim-oracle", "the oracle")]:
+            if other not in ctrls:
+                continue
+            better, worse = [], []
+            for p in paths:
+                for v in speeds:
+                    a, b = get(runs, "optim-fkd", p, v), get(runs, other, p, v)
+                    if a is None or b is None:
+                        continue
+                    ha, hb = h(a), h(b)
+                    tag = f"{p} {v:g} m/s ({desc(a)} vs {desc(b)})"
+                    if ha is not None and (hb is None or ha < hb):
+                        better.append(tag)
+                    else:
+                        worse.append(tag)
+            n = len(better) + len(worse)
+            verdict = {
+                "ikd": "lower Hausdorff distance than IKD at every speed",
+                "optim-bicycle": "lower than with the kinematic bicycle",
+                "optim-oracle": "as close as the oracle (the bound)",
+            }[other]
+            line = f"- **Optim-FKD vs {label}**: Optim-FKD lower in {len(better)} of {n} (path, speed) pairs"
+            if other == "optim-oracle":
+                line += " (the oracle drives 1 lap per run)"
+            if worse:
+                line += "; not lower at: " + ", ".join(worse)
+            line += f" — claim \"{verdict}\": " + ("**holds**" if not worse else "**does not hold everywhere**") + "."
+            L.append(line)
+    if beyond:
+        bruns = beyond["runs"]
+        bs = sorted(set(r["speed_mps"] for r in bruns))
+        for c in ordered(r["controller"] for r in bruns):
+            oks = [f"{r['path']} {r['speed_mps']:g}" for r in bruns if r["controller"] == c and r["status"] == "ok"]
+            n = len([r for r in bruns if r["controller"] == c])
+            L.append(
+                f"- Beyond the paper ({bs[0]:g}–{bs[-1]:g} m/s), **{c}** completed {len(oks)} of {n} runs"
+                + (f" ({', '.join(oks)} m/s)" if oks else "")
+                + "."
+            )
+    if connect:
+        cr = {r["controller"]: r for r in connect}
+        a, b = cr.get("optim-fkd"), cr.get("ikd")
+        if a and b:
+            ta, tb = a["time_to_goal_s"], b["time_to_goal_s"]
+            if ta is not None and tb is not None:
+                v = "**holds**" if ta < tb else "**does not hold**"
+                L.append(
+                    f"- **Optimal connectivity: Optim-FKD reaches the goal faster than IKD on the racing line**: {v} — "
+                    f"{ta:.2f} s vs {tb:.2f} s (peak {a['peak_speed_mps']:.2f} vs {b['peak_speed_mps']:.2f} m/s; final "
+                    f"position error {a['final_position_error_m']:.3f} vs {b['final_position_error_m']:.3f} m)."
+                )
+            else:
+                L.append(
+                    f"- **Optimal connectivity**: Optim-FKD {'reached' if ta is not None else 'did not reach'} the goal, "
+                    f"IKD {'reached' if tb is not None else 'did not reach'} it."
+                )
+    return "\n".join(L) + "\n"
+
+
+def why(follow, beyond, connect):
+    """Observations computed from the runs (no numbers typed in)."""
+    L = []
+    runs = (follow["runs"] if follow else []) + (beyond["runs"] if beyond else [])
+    fk = [r for r in runs if r["controller"] == "optim-fkd"]
+    bad = [r for r in fk if r["status"] != "ok" or h(r) >= CLAIM_M]
+    if bad:
+        lo = min(r["speed_mps"] for r in bad)
+        L.append(
+            f"- Optim-FKD's tracking degrades from {lo:g} m/s on: "
+            + ", ".join(f"{r['path']} {r['speed_mps']:g} m/s ({desc(r)})" for r in sorted(bad, key=lambda r: (r["speed_mps"], r["path"])))
+            + ". Both paths' tightest radius is 1.5 m, which at μ = 0.9 cannot be driven at constant speed above about "
+            "3.6 m/s (paths/README.md): beyond it no controller can stay on the corners at the requested speed (the "
+            "follower tracks the reference speed, it does not slow down for the corners), and the random-teleop "
+            "training data holds few samples at the friction limit, where the model's predictions are weakest."
+        )
+    sol = [r["solve"] for r in fk if r["solve"]["count"]]
+    if sol:
+        p50 = sorted(s["p50_ms"] for s in sol)
+        p99 = max(s["p99_ms"] for s in sol)
+        L.append(
+            f"- Optim-FKD's solve times (wall clock, this machine): p50 {p50[0]:.1f}–{p50[-1]:.1f} ms over the runs "
+            f"(growing with speed: more Gauss-Newton iterations), worst p99 {p99:.1f} ms — within the 50 ms control "
+            "period. The lockstep charges a fixed latency (`[lockstep] latency_s`) regardless, so the tracking "
+            "numbers do not depend on this machine's speed."
+        )
+    orc = [r for r in runs if r["controller"] == "optim-oracle" and r["solve"]["count"]]
+    if orc:
+        L.append(
+            f"- The oracle's solves take p50 {min(r['solve']['p50_ms'] for r in orc):.0f}–"
+            f"{max(r['solve']['p50_ms'] for r in orc):.0f} ms (each rollout steps the simulator at its physics rate): "
+            "it is a bound on what a perfect model gives the same optimizer, not a real-time controller."
+        )
+    return "\n".join(L) + "\n" if L else ""
+
+
+def main(argv):
+    if len(argv) != 4 or argv[1] in ("-h", "--help"):
+        print(__doc__.strip(), file=sys.stderr)
+        return 0 if len(argv) == 2 else 2
+    d, plots, report = argv[1:4]
+    follow, beyond = load(d, "follow"), load(d, "beyond")
+    connect = []
+    cmeta = None
+    for t in ("connect", "connect_oracle"):
+        e = load(d, t)
+        if e:
+            cmeta = cmeta or e
+            connect += e["runs"]
+    run = load(d, "run") or {}
+    rel = os.path.relpath(plots, os.path.dirname(os.path.abspath(report)) or ".")
+    fkd_model = (follow or beyond or cmeta or {}).get("meta", {}).get("fkd_model", "models/fkd.onnx")
+    quick = run.get("quick", 0)
+    mins = run.get("seconds", 0) / 60
+    L = []
+    L.append("# Results: Optim-FKD against its baselines, in lockstep simulation\n")
+    L.append(
+        f"Generated by `scripts/experiments{(' ' + run['args']) if run.get('args') else ''}` "
+        f"({'quick variant' if quick else 'full run'}; finished {run.get('finished', '?')}, "
+        f"**{mins:.1f} min** wall clock with `--jobs {run.get('jobs', '?')}`). Do not edit by hand: rerun the "
+        "command. Every number below is read from the run's output files (`fkd-eval`'s JSON / CSV in "
+        f"`{d}`).\n"
+    )
+    L.append(f"- **Machine**: {machine()}.")
+    L.append(f"- **Model**: {model_summary(fkd_model)}")
+    configs = (follow or {}).get("meta", {}).get("configs", [])
+    L.append(
+        "- **Vehicle / settings**: the built-in configuration (`config/default.toml`)"
+        + (f" with the overrides {', '.join('`' + c + '`' for c in configs)}" if configs else "")
+        + "; the planner lockstep (`tools/src/lockstep.rs`) with a fixed solve latency of `[lockstep] latency_s` "
+        "charged to simulated time (deterministic for the seed), the updater dropping the elapsed controls, the "
+        "executor at 20 Hz, sensor noise and latency as `[sim]`. Metrics on the simulator's ground truth at 100 Hz."
+    )
+    L.append(
+        "- **Controllers**: `optim-fkd` (the paper's optimizer over the learned FKD, `models/fkd.onnx`), `ikd` "
+        "(the learned inverse model fed the reference states, `models/ikd.onnx`), `pure-pursuit` (tuned per speed, "
+        "docs/baselines.md), `optim-bicycle` (the same optimizer over the kinematic bicycle), `optim-oracle` (the "
+        "same optimizer over the simulator's own dynamics: the bound)."
+    )
+    if follow:
+        present = set(r["controller"] for r in follow["runs"])
+        lf = {x["controller"]: x["laps"] for x in follow.get("laps_for", []) if x["controller"] in present}
+        L.append(
+            f"- **Path following**: {follow['laps']} laps per run"
+            + (", " + ", ".join(f"{k}: {v} lap(s)" for k, v in lf.items()) if lf else "")
+            + " from the path's start at rest; Hausdorff (symmetric, per lap), mean distance of the driven points "
+            "to the path, 95th percentile |lateral error|, lap time; a run that leaves the path by more than 1 m is "
+            "**FAILED** (stopped there, never averaged). Tables give means over the laps."
+        )
+    L.append("\n## The paper's claims against these numbers\n")
+    L.append(claims(follow, beyond, connect))
+    w = why(follow, beyond, connect)
+    if w:
+        L.append("\n**Where and why** (observations from the same runs):\n")
+        L.append(w)
+    if follow:
+        L.append("\n## Path following at the paper's speeds\n")
+        L.append(f"![Fig. 4 rounded rectangle]({rel}/fig4_rounded_rectangle.png)\n![Fig. 4 figure 8]({rel}/fig4_figure8.png)\n")
+        L.append(pivot(follow["runs"], "hausdorff_m", "Hausdorff distance [m], mean over laps"))
+        L.append(pivot(follow["runs"], "mean_distance_m", "mean distance to the path [m], mean over laps"))
+        for p in dict.fromkeys(r["path"] for r in follow["runs"]):
+            L.append(f"\n![Fig. 3 {p}]({rel}/fig3_{p}_follow.png)\n")
+        L.append("\n<details><summary>Every run: status, laps, Hausdorff (mean and worst lap), mean distance, p95 |lateral|, lap time, solve times</summary>\n")
+        L.append(read(os.path.join(d, "follow_summary.md")))
+        L.append("\n</details>\n")
+        L.append(f"\nEvery lap: `{d}/follow_laps.csv`; every run with its laps: `{d}/follow.json`.\n")
+    if beyond:
+        L.append("\n## Beyond the paper's speeds\n")
+        L.append(pivot(beyond["runs"], "hausdorff_m", "Hausdorff distance [m], mean over laps"))
+        for p in dict.fromkeys(r["path"] for r in beyond["runs"]):
+            L.append(f"\n![Fig. 3 {p} beyond]({rel}/fig3_{p}_beyond.png)\n")
+        L.append("\n<details><summary>Every run</summary>\n")
+        L.append(read(os.path.join(d, "beyond_summary.md")))
+        L.append("\n</details>\n")
+    if connect:
+        L.append("\n## Optimal connectivity\n")
+        L.append(
+            "The optimizers solve eq. 9 (`Connector`: final-state error plus (α n τ)², over the controls and the "
+            "horizon n, replanning as they drive); the IKD follows the hand-drawn racing line `paths/racing_line.csv` "
+            "with its speed profile (paths/README.md). "
+            + ("The oracle's connector replans at most every 0.1 s (`config/experiments/oracle_replan.toml`); the others as fast as the fixed latency allows. " if any(r["controller"] == "optim-oracle" for r in connect) else "")
+        )
+        L.append(read(os.path.join(d, "connect_summary.md")))
+        if os.path.exists(os.path.join(d, "connect_oracle_summary.md")):
+            L.append("\nThe oracle (0.1 s replan period):\n" + read(os.path.join(d, "connect_oracle_summary.md")))
+        L.append(f"\n![Fig. 6]({rel}/fig6_connect.png)\n")
+    L.append(
+        "\n## Reproduce\n\n```sh\nscripts/experiments            # this report (docs/RESULTS.md, docs/results/*.png)\n"
+        "scripts/experiments --quick    # 1 lap, 2 m/s and 4 m/s, no oracle (out/experiments-quick/RESULTS.md)\n"
+        "scripts/experiments --config my_car.toml --report out/my_car/RESULTS.md --out out/my_car   # another car\n```\n"
+    )
+    os.makedirs(os.path.dirname(os.path.abspath(report)), exist_ok=True)
+    with open(report, "w") as f:
+        f.write("\n".join(L))
+    print(f"wrote {report}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,102 @@
+//! The experiment harness end to end, small: `fkd-eval follow` on one path at one speed for one lap with the
+//! cheap controllers (and Optim-FKD when the shipped model is there), and `fkd-eval connect`; the outputs
+//! exist and their numbers are sane. What `scripts/experiments --quick` runs, smaller.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn out_dir(tag: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("fkd_eval_{tag}_{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn eval(args: &[&str]) -> std::process::Output {
+    let o = Command::new(env!("CARGO_BIN_EXE_fkd-eval")).current_dir(repo()).args(args).output().unwrap();
+    assert!(o.status.success(), "fkd-eval {args:?}: {}", String::from_utf8_lossy(&o.stderr));
+    o
+}
+
+fn fkd_available() -> bool {
+    repo().join("models/fkd.onnx").exists()
+        && fkd_learn::onnx_model::OnnxFkd::load(repo().join("models/fkd.onnx")).is_ok()
+}
+
+#[test]
+fn quick_follow_writes_every_lap_and_sane_metrics() {
+    let out = out_dir("follow");
+    let mut controllers = vec!["pure-pursuit", "ikd", "optim-bicycle"];
+    if fkd_available() {
+        controllers.push("optim-fkd");
+    }
+    let cs = controllers.join(",");
+    let o = out.to_str().unwrap();
+    eval(&[
+        "follow",
+        "--controllers",
+        &cs,
+        "--paths",
+        "paths/figure8.csv",
+        "--speeds",
+        "2.0",
+        "--laps",
+        "1",
+        "--out",
+        o,
+    ]);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("follow.json")).unwrap()).unwrap();
+    let runs = json["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), controllers.len());
+    for (r, c) in runs.iter().zip(&controllers) {
+        assert_eq!(r["controller"], *c);
+        assert_eq!(r["status"], "ok", "{r}");
+        let laps = r["laps"].as_array().unwrap();
+        assert_eq!(laps.len(), 1);
+        let h = r["mean"]["hausdorff_m"].as_f64().unwrap();
+        let md = r["mean"]["mean_distance_m"].as_f64().unwrap();
+        let t = r["mean"]["lap_time_s"].as_f64().unwrap();
+        // Every controller follows the figure 8 at 2 m/s within 0.2 m; a lap of 22.96 m takes about 11.5 s.
+        assert!(h > 0.0 && h < 0.2 && md > 0.0 && md <= h, "{c}: {r}");
+        assert!((10.5..14.0).contains(&t), "{c}: lap time {t}");
+        assert!(r["solve"]["count"].as_u64().unwrap() > 100, "{c}: {r}");
+        assert!(r["solve"]["p50_ms"].as_f64().unwrap() <= r["solve"]["p99_ms"].as_f64().unwrap());
+        let trace = out.join(format!("traces/follow/figure8__{c}__2.csv"));
+        let rows = std::fs::read_to_string(&trace).unwrap().lines().count();
+        assert!(rows > 200, "{}: {rows} rows", trace.display());
+    }
+    let csv = std::fs::read_to_string(out.join("follow_laps.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 1 + controllers.len());
+    let md = std::fs::read_to_string(out.join("follow_summary.md")).unwrap();
+    assert!(md.contains("**figure8**") && controllers.iter().all(|c| md.contains(c)), "{md}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn quick_connect_reaches_the_goal() {
+    let out = out_dir("connect");
+    let o = out.to_str().unwrap();
+    eval(&["connect", "--controllers", "optim-bicycle,ikd", "--max-time", "15", "--out", o]);
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("connect.json")).unwrap()).unwrap();
+    let runs = json["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 2);
+    for r in runs {
+        let c = r["controller"].as_str().unwrap();
+        // The car moved off the start and came to the goal's side of the arena.
+        assert!(r["peak_speed_mps"].as_f64().unwrap() > 0.5, "{c}: {r}");
+        assert!(r["final_x"].as_f64().unwrap() < -3.0, "{c}: {r}");
+        assert!(out.join(format!("traces/connect/{c}.csv")).exists());
+    }
+    // The IKD on the racing line arrives (the bicycle optimizer's arrival depends on its model error).
+    let ikd = &runs[1];
+    assert_eq!(ikd["method"], "racing line");
+    assert_eq!(ikd["reached"], true, "{ikd}");
+    assert!(ikd["time_to_goal_s"].as_f64().unwrap() > 1.0);
+    assert!(std::fs::read_to_string(out.join("connect_summary.md")).unwrap().contains("time to goal"));
+    let _ = std::fs::remove_dir_all(&out);
+}
