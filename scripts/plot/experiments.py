@@ -114,9 +114,9 @@ def fig4(d, out, exps):
                 top = max([top] + [y for _, y in ok])
                 ax.plot([x for x, _ in ok], [y for _, y in ok], marker="o", ms=3, color=COLORS.get(c, "k"), label=c)
             ymax = min(max(top * 1.15, 0.25), 1.05)
-            for c in ordered(r["controller"] for r in rs):
+            for k2, c in enumerate(ordered(r["controller"] for r in rs)):
                 bad = [r["speed_mps"] for r in rs if r["controller"] == c and r["status"] != "ok"]
-                ax.plot(bad, [ymax * 0.97] * len(bad), "x", color=COLORS.get(c, "k"), ms=7, mew=2)
+                ax.plot(bad, [ymax * (0.97 - 0.05 * k2)] * len(bad), "x", color=COLORS.get(c, "k"), ms=6, mew=2)
             if key == "hausdorff_m":
                 ax.axhline(0.2, color="tab:red", lw=0.8, ls="--", label="0.2 m (paper's claim)")
             ax.set_ylim(0, ymax)
@@ -124,7 +124,7 @@ def fig4(d, out, exps):
             ax.set_ylabel(label)
             ax.grid(True, alpha=0.3)
         axes[0].legend(fontsize=7)
-        fig.suptitle(f"{path}: mean over laps; x at the top = failed (left the path by > 1 m) or incomplete", fontsize=9)
+        fig.suptitle(f"{path}: mean over laps; x at the top (one row per controller) = failed (left the path by > 1 m) or incomplete", fontsize=9)
         fig.tight_layout()
         fn = os.path.join(out, f"fig4_{path}.png")
         fig.savefig(fn, dpi=DPI)

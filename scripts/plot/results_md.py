@@ -11,6 +11,7 @@ import platform
 import subprocess
 import sys
 
+run_jobs = "?"
 ORDER = ["optim-fkd", "ikd", "pure-pursuit", "optim-bicycle", "optim-oracle"]
 CLAIM_M = 0.2  # the paper's Hausdorff claim for Optim-FKD at 1-3 m/s
 
@@ -208,7 +209,24 @@ def claims(follow, beyond, connect):
     return "\n".join(L) + "\n"
 
 
-def why(follow, beyond, connect):
+def accel_first_s(d, r, window=1.0):
+    """Mean forward acceleration over the first `window` s after the first motion, from the trace."""
+    fn = os.path.join(d, r.get("trace_file") or "")
+    if not r.get("trace_file") or not os.path.exists(fn):
+        return None
+    rows = read_csv(fn)
+    t = [float(x["t_s"]) for x in rows]
+    v = [float(x["vx"]) for x in rows]
+    i0 = next((i for i, vi in enumerate(v) if abs(vi) > 0.02), None)
+    if i0 is None:
+        return None
+    i1 = next((i for i in range(i0, len(t)) if t[i] - t[i0] >= window), None)
+    if i1 is None:
+        return None
+    return (v[i1] - v[i0]) / (t[i1] - t[i0])
+
+
+def why(d, follow, beyond, connect):
     """Observations computed from the runs (no numbers typed in)."""
     L = []
     runs = (follow["runs"] if follow else []) + (beyond["runs"] if beyond else [])
@@ -217,31 +235,143 @@ def why(follow, beyond, connect):
     if bad:
         lo = min(r["speed_mps"] for r in bad)
         L.append(
-            f"- Optim-FKD's tracking degrades from {lo:g} m/s on: "
-            + ", ".join(f"{r['path']} {r['speed_mps']:g} m/s ({desc(r)})" for r in sorted(bad, key=lambda r: (r["speed_mps"], r["path"])))
+            f"- **Optim-FKD fails from {lo:g} m/s on**: "
+            + ", ".join(f"{r['path']} {r['speed_mps']:g} m/s ({desc(r)}, {r['laps_completed']} laps first)" for r in sorted(bad, key=lambda r: (r["speed_mps"], r["path"])))
             + ". Both paths' tightest radius is 1.5 m, which at μ = 0.9 cannot be driven at constant speed above about "
-            "3.6 m/s (paths/README.md): beyond it no controller can stay on the corners at the requested speed (the "
-            "follower tracks the reference speed, it does not slow down for the corners), and the random-teleop "
-            "training data holds few samples at the friction limit, where the model's predictions are weakest."
+            "3.6 m/s (paths/README.md), so at these speeds the car must slide or lag the reference."
+        )
+        orc = [(r, get(runs, "optim-oracle", r["path"], r["speed_mps"])) for r in bad]
+        held = [(r, o) for r, o in orc if o is not None and o["status"] == "ok"]
+        if held:
+            L.append(
+                "  The same optimizer with the simulator's own dynamics (the oracle) stays on the path in "
+                f"{len(held)} of {len(orc)} of these runs — "
+                + ", ".join(
+                    f"{r['path']} {r['speed_mps']:g} m/s: Hausdorff {o['mean']['hausdorff_m']:.3f} m, lap "
+                    f"{o['mean']['lap_time_s']:.2f} s (the requested speed would take "
+                    f"{read_len(o) / r['speed_mps']:.2f} s)"
+                    for r, o in held
+                )
+                + ": it gives up speed where the tires saturate. So the shortfall is the learned model's, not the "
+                "formulation's: the plans built on the FKD's predictions run wide where the tires saturate."
+                + model_bands_text()
+            )
+    bike = [r for r in (follow["runs"] if follow else []) if r["controller"] == "optim-bicycle"]
+    worse = []
+    for b_ in bike:
+        a_ = get(runs, "optim-fkd", b_["path"], b_["speed_mps"])
+        if h(a_) is not None and h(b_) is not None and h(b_) <= h(a_):
+            worse.append((a_, b_))
+    if worse:
+        L.append(
+            "- **The kinematic-bicycle optimizer beats Optim-FKD at** "
+            + ", ".join(f"{a_['path']} {a_['speed_mps']:g} m/s ({h(b_):.3f} vs {h(a_):.3f} m)" for a_, b_ in worse)
+            + f"; above {max(a_['speed_mps'] for a_, _ in worse):g} m/s Optim-FKD is better everywhere. At low "
+            "speed the simulated car turns on its kinematic radius (`fkd-sim --physics-report`, README), so the "
+            "bicycle is nearly exact and the learned model's small errors are all that is left; as the tires slip "
+            "with speed the bicycle's error grows faster than the learned model's (validation errors by band in "
+            "the model line above)."
         )
     sol = [r["solve"] for r in fk if r["solve"]["count"]]
     if sol:
         p50 = sorted(s["p50_ms"] for s in sol)
         p99 = max(s["p99_ms"] for s in sol)
         L.append(
-            f"- Optim-FKD's solve times (wall clock, this machine): p50 {p50[0]:.1f}–{p50[-1]:.1f} ms over the runs "
-            f"(growing with speed: more Gauss-Newton iterations), worst p99 {p99:.1f} ms — within the 50 ms control "
-            "period. The lockstep charges a fixed latency (`[lockstep] latency_s`) regardless, so the tracking "
-            "numbers do not depend on this machine's speed."
+            f"- Optim-FKD's solve times (wall clock, this machine, {run_jobs} runs in parallel on shared cores): p50 "
+            f"{p50[0]:.1f}–{p50[-1]:.1f} ms over the runs, worst p99 {p99:.1f} ms (the control period is 50 ms). "
+            "The lockstep charges a fixed latency (`[lockstep] latency_s`) regardless, so the tracking numbers do "
+            "not depend on this machine's speed."
         )
     orc = [r for r in runs if r["controller"] == "optim-oracle" and r["solve"]["count"]]
     if orc:
         L.append(
             f"- The oracle's solves take p50 {min(r['solve']['p50_ms'] for r in orc):.0f}–"
             f"{max(r['solve']['p50_ms'] for r in orc):.0f} ms (each rollout steps the simulator at its physics rate): "
-            "it is a bound on what a perfect model gives the same optimizer, not a real-time controller."
+            "it bounds what a perfect model gives the same optimizer; it is not a real-time controller (charged the "
+            "same fixed latency as the others)."
         )
+    cr = {r["controller"]: r for r in connect}
+    a_, b_, o_ = cr.get("optim-fkd"), cr.get("ikd"), cr.get("optim-oracle")
+    if a_ and b_ and a_["time_to_goal_s"] is not None and b_["time_to_goal_s"] is not None:
+        aa, ab = accel_first_s(d, a_), accel_first_s(d, b_)
+        s_ = (
+            f"- **Connectivity**: Optim-FKD drives a {'shorter' if a_['path_length_m'] < b_['path_length_m'] else 'longer'} "
+            f"line than the racing line ({a_['path_length_m']:.2f} m vs {b_['path_length_m']:.2f} m) and "
+            f"{'reaches' if a_['time_to_goal_s'] < b_['time_to_goal_s'] else 'still arrives later than'} the IKD"
+        )
+        if aa is not None and ab is not None:
+            s_ += f"; it accelerates at {aa:.2f} m/s² over its first second against the IKD's {ab:.2f} m/s² (which follows the racing line's speed ramp)"
+        if o_ and o_["time_to_goal_s"] is not None:
+            ao = accel_first_s(d, o_)
+            s_ += (
+                f". The oracle, the same eq. 9 with the true dynamics, takes {o_['time_to_goal_s']:.2f} s on a "
+                f"{o_['path_length_m']:.2f} m line"
+                + (f" ({ao:.2f} m/s² over its first second)" if ao is not None else "")
+                + (
+                    ": the formulation beats the hand-drawn line and the learned model holds it back. Our reading (not "
+                    "measured separately): the FKD's predicted response to hard acceleration while turning differs "
+                    "from the car's, so the optimizer settles on gentler controls than the car could take."
+                    if o_["time_to_goal_s"] < b_["time_to_goal_s"] <= a_["time_to_goal_s"]
+                    else "."
+                )
+            )
+        L.append(s_ + "")
     return "\n".join(L) + "\n" if L else ""
+
+
+MODEL_FILE = "models/fkd.onnx"
+
+
+def model_bands():
+    """(band, FKD median, FKD p90, bicycle median) of the 1 s open-loop position error, from the model's metadata."""
+    try:
+        import onnx
+
+        md = {p.key: p.value for p in onnx.load(MODEL_FILE).metadata_props}
+        out = []
+        for b in json.loads(md.get("validation", "[]")):
+            if b.get("band") == "all":
+                continue
+            f = next(x for x in b["fkd"] if x["horizon_s"] == 1.0)
+            k = next(x for x in b["bicycle"] if x["horizon_s"] == 1.0)
+            out.append((b["band"], f["pos_median_m"], f["pos_p90_m"], k["pos_median_m"]))
+        return out
+    except Exception:  # noqa: BLE001
+        return []
+
+
+def model_bands_text():
+    bands = model_bands()
+    if not bands:
+        return ""
+    return (
+        " The model's own validation error (1 s open loop, median / p90 position) grows with speed: "
+        + ", ".join(f"{b}: {m:.3f} / {p:.3f} m" for b, m, p, _ in bands)
+        + "; its fastest band is open-ended, and how much of the 30 min of random teleop lies at the friction limit "
+        "is not measured here."
+    )
+
+
+def read_len(r):
+    """The length of the path of a follow run (from its file)."""
+    try:
+        rows = read_csv(r["path_file"])
+    except OSError:
+        return float("nan")
+    import math as _m
+
+    xs = [float(x["x"]) for x in rows]
+    ys = [float(x["y"]) for x in rows]
+    n = sum(_m.hypot(xs[i + 1] - xs[i], ys[i + 1] - ys[i]) for i in range(len(xs) - 1))
+    return n + _m.hypot(xs[0] - xs[-1], ys[0] - ys[-1])
+
+
+def read_csv(fn):
+    import csv
+
+    with open(fn) as f:
+        rows = [l for l in f if l.strip() and not l.startswith("#")]
+    return list(csv.DictReader(rows))
 
 
 def main(argv):
@@ -259,7 +389,9 @@ def main(argv):
             connect += e["runs"]
     run = load(d, "run") or {}
     rel = os.path.relpath(plots, os.path.dirname(os.path.abspath(report)) or ".")
+    global MODEL_FILE
     fkd_model = (follow or beyond or cmeta or {}).get("meta", {}).get("fkd_model", "models/fkd.onnx")
+    MODEL_FILE = fkd_model
     quick = run.get("quick", 0)
     mins = run.get("seconds", 0) / 60
     L = []
@@ -269,7 +401,9 @@ def main(argv):
         f"({'quick variant' if quick else 'full run'}; finished {run.get('finished', '?')}, "
         f"**{mins:.1f} min** wall clock with `--jobs {run.get('jobs', '?')}`). Do not edit by hand: rerun the "
         "command. Every number below is read from the run's output files (`fkd-eval`'s JSON / CSV in "
-        f"`{d}`).\n"
+        f"`{d}`"
+        + (f", copied to `{os.path.relpath(os.path.join(plots, 'data'), os.path.dirname(os.path.abspath(report)))}/`" if os.path.isdir(os.path.join(plots, "data")) else "")
+        + ").\n"
     )
     L.append(f"- **Machine**: {machine()}.")
     L.append(f"- **Model**: {model_summary(fkd_model)}")
@@ -299,7 +433,9 @@ def main(argv):
         )
     L.append("\n## The paper's claims against these numbers\n")
     L.append(claims(follow, beyond, connect))
-    w = why(follow, beyond, connect)
+    global run_jobs
+    run_jobs = run.get("jobs", "?")
+    w = why(d, follow, beyond, connect)
     if w:
         L.append("\n**Where and why** (observations from the same runs):\n")
         L.append(w)
@@ -313,7 +449,8 @@ def main(argv):
         L.append("\n<details><summary>Every run: status, laps, Hausdorff (mean and worst lap), mean distance, p95 |lateral|, lap time, solve times</summary>\n")
         L.append(read(os.path.join(d, "follow_summary.md")))
         L.append("\n</details>\n")
-        L.append(f"\nEvery lap: `{d}/follow_laps.csv`; every run with its laps: `{d}/follow.json`.\n")
+        dd = f"{rel}/data" if os.path.isdir(os.path.join(plots, "data")) else d
+        L.append(f"\nEvery lap: [`{dd}/follow_laps.csv`]({dd}/follow_laps.csv); every run with its laps: `{dd}/follow.json` (beyond the paper: `beyond_*`).\n")
     if beyond:
         L.append("\n## Beyond the paper's speeds\n")
         L.append(pivot(beyond["runs"], "hausdorff_m", "Hausdorff distance [m], mean over laps"))
