@@ -14,6 +14,8 @@ use serde::Deserialize;
 pub struct ExecutorConfig {
     pub rate_hz: f64,
     pub max_staleness_s: f64,
+    /// A queue published longer ago than this is not followed (its producer is gone or stuck).
+    pub max_queue_age_s: f64,
     pub brake_current_a: f64,
     pub v_min_mps: f64,
     pub v_max_mps: f64,
@@ -41,6 +43,7 @@ impl ExecutorConfig {
         let positive = [
             ("executor.rate_hz", self.rate_hz),
             ("executor.max_staleness_s", self.max_staleness_s),
+            ("executor.max_queue_age_s", self.max_queue_age_s),
             ("executor.max_accel_mps2", self.max_accel_mps2),
             ("executor.max_decel_mps2", self.max_decel_mps2),
             ("executor.max_steer_rate_radps", self.max_steer_rate_radps),
@@ -83,6 +86,7 @@ pub struct ExecutorCore {
     cal: Calibration,
     period_s: f64,
     max_staleness_ns: u64,
+    max_queue_age_ns: u64,
     /// The last valid control, the end of its slot, and its provenance.
     last_valid: Option<LastValid>,
     v_prev: f64,
@@ -104,6 +108,7 @@ impl ExecutorCore {
         Self {
             period_s: 1.0 / cfg.rate_hz,
             max_staleness_ns: s_to_ns(cfg.max_staleness_s),
+            max_queue_age_ns: s_to_ns(cfg.max_queue_age_s),
             cfg,
             cal,
             last_valid: None,
@@ -120,11 +125,14 @@ impl ExecutorCore {
     /// Decides the actuation of the period whose deadline is `deadline_ns`, woken at `now_ns`, from the
     /// newest control queue (if any). `t_ns` is set to `now_ns`; the caller stamps it again once written.
     ///
+    /// - a queue published more than `max_queue_age` before the deadline is ignored: a producer that died or
+    ///   hangs is not followed to the end of its last queue (plans cover 1 s; the watchdog must act sooner);
     /// - a finite control in the slot that contains the deadline → DRIVE with it;
     /// - none, but the last valid slot ended no more than `max_staleness` ago → HOLD the last control;
     /// - otherwise → BRAKE with the servo centred (the watchdog), until fresh controls arrive.
     pub fn step(&mut self, queue: Option<&ControlQueue>, deadline_ns: u64, now_ns: u64) -> Actuation {
-        let slot = queue.and_then(|q| {
+        let fresh = |q: &&ControlQueue| deadline_ns.saturating_sub(q.t_pub_ns) <= self.max_queue_age_ns;
+        let slot = queue.filter(fresh).and_then(|q| {
             q.slot_at(deadline_ns).filter(|(_, c)| c.is_finite()).map(|(t, c)| LastValid {
                 control: c,
                 valid_until_ns: t + q.dt_ns,
@@ -249,7 +257,14 @@ mod tests {
     }
 
     fn queue(seq: u64, t_start: u64, n: usize, c: Control) -> ControlQueue {
-        let mut q = ControlQueue { seq, t_start_ns: t_start, dt_ns: 50 * MS, len: n as u32, ..Default::default() };
+        let mut q = ControlQueue {
+            seq,
+            t_pub_ns: t_start,
+            t_start_ns: t_start,
+            dt_ns: 50 * MS,
+            len: n as u32,
+            ..Default::default()
+        };
         for i in 0..n {
             q.controls[i] = c;
         }
@@ -282,10 +297,11 @@ mod tests {
     #[test]
     fn calibration_maps_v_and_omega_to_erpm_and_servo() {
         let mut c = core();
-        let q = queue(3, 0, 100, Control { v: 1.0, omega: 0.5 });
-        // Run until the rate limits are through.
+        let mut q = queue(3, 0, 100, Control { v: 1.0, omega: 0.5 });
+        // Run until the rate limits are through (the producer republishing every period).
         let mut a = c.step(Some(&q), 0, 0);
         for k in 1..20 {
+            q.t_pub_ns = k * 50 * MS;
             a = c.step(Some(&q), k * 50 * MS, k * 50 * MS);
         }
         assert_eq!(a.mode, DRIVE);
@@ -300,12 +316,13 @@ mod tests {
     #[test]
     fn speed_and_steering_are_rate_limited_and_clipped() {
         let mut c = core();
-        let q = queue(1, 0, 100, Control { v: 50.0, omega: 100.0 });
+        let mut q = queue(1, 0, 100, Control { v: 50.0, omega: 100.0 });
         let a = c.step(Some(&q), 0, 0);
         assert!((a.control.v - 6.0 * 0.05).abs() < 1e-12, "first period: max_accel * tau");
         assert!((a.steer - 6.0 * 0.05).abs() < 1e-12, "first period: max steer rate * tau");
         let mut a = a;
         for k in 1..100 {
+            q.t_pub_ns = k * 50 * MS;
             a = c.step(Some(&q), k * 50 * MS, k * 50 * MS);
         }
         assert_eq!(a.control.v, 6.0);
@@ -331,6 +348,22 @@ mod tests {
     }
 
     #[test]
+    fn a_queue_nobody_republishes_is_dropped_after_max_queue_age() {
+        let mut c = core();
+        // A 1 s plan published at 0; its producer dies. Followed while younger than 0.3 s, then held for
+        // max_staleness (0.2 s) after the last slot driven, then the watchdog brakes — long before 1 s.
+        let q = queue(5, 0, 20, Control { v: 2.0, omega: 0.0 });
+        assert_eq!(c.step(Some(&q), 300 * MS, 300 * MS).mode, DRIVE);
+        assert_eq!(c.step(Some(&q), 350 * MS, 350 * MS).mode, HOLD);
+        assert_eq!(c.step(Some(&q), 550 * MS, 550 * MS).mode, HOLD);
+        assert_eq!(c.step(Some(&q), 600 * MS, 600 * MS).mode, BRAKE);
+        // Republished (a restarted producer): driven again.
+        let mut q2 = q;
+        q2.t_pub_ns = 650 * MS;
+        assert_eq!(c.step(Some(&q2), 650 * MS, 650 * MS).mode, DRIVE);
+    }
+
+    #[test]
     fn non_finite_controls_are_never_sent() {
         let mut c = core();
         let q = queue(1, 0, 10, Control { v: f64::NAN, omega: 0.0 });
@@ -351,9 +384,10 @@ mod tests {
     #[test]
     fn reverse_steers_the_same_curvature() {
         let mut c = core();
-        let q = queue(1, 0, 100, Control { v: -0.5, omega: -0.25 });
+        let mut q = queue(1, 0, 100, Control { v: -0.5, omega: -0.25 });
         let mut a = c.step(Some(&q), 0, 0);
         for k in 1..20 {
+            q.t_pub_ns = k * 50 * MS;
             a = c.step(Some(&q), k * 50 * MS, k * 50 * MS);
         }
         // curvature = omega / v = 0.5 either way

@@ -121,9 +121,11 @@ fn a_failing_planner_leaves_the_watchdog_to_brake_and_the_car_stops() {
     assert!(p.plan_errors > 50, "{p:?}");
     let q = trace.last_queue.expect("queues before the failure");
     assert!(q.t_pub_ns < fail_at + 100_000_000);
-    // The last queue runs out at its end; the executor holds its last control for at most max_staleness_s,
-    // then brakes at its next period.
-    let bound = q.t_end_ns() + fkd_common::clock::s_to_ns(ex.max_staleness_s) + ex.period_ns();
+    // Nobody republishes: the last queue is ignored once older than max_queue_age_s (long before its 1 s end),
+    // the executor holds its last control for at most max_staleness_s after that slot, then brakes.
+    let s_ns = fkd_common::clock::s_to_ns;
+    let bound =
+        (q.t_pub_ns + s_ns(ex.max_queue_age_s) + s_ns(ex.max_staleness_s) + 2 * ex.period_ns()).min(q.t_end_ns());
     let brake = trace.actuation.iter().find(|a| a.t_deadline_ns > q.t_pub_ns && a.mode == BRAKE).expect("a brake");
     let t_stop = trace.truth.iter().find(|g| g.t_ns >= brake.t_deadline_ns && g.state.vx.abs() < 0.05).map(|g| g.t_ns);
     eprintln!(
