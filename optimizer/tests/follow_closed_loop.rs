@@ -66,3 +66,36 @@ fn oracle_model_follows_the_figure8() {
     eprintln!("oracle model, 2 m/s, {secs} s: max deviation {max:.3} m, mean {mean:.3} m after 3 s");
     assert!(max < 0.1 && mean < 0.03, "max deviation {max}, mean {mean}");
 }
+
+/// The learned FKD: `models/fkd.onnx` of the repository (or `$FKD_TEST_MODEL`); skipped without one.
+#[test]
+fn fkd_model_follows_the_figure8() {
+    let file = std::env::var_os("FKD_TEST_MODEL")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| repo_file("models/fkd.onnx"));
+    if !file.is_file() {
+        eprintln!("skipped: no trained model at {} (set FKD_TEST_MODEL to use another)", file.display());
+        return;
+    }
+    let model = match fkd_learn::onnx_model::OnnxFkd::load(&file) {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("skipped: {e}");
+            return;
+        }
+    };
+    let speed: f64 = std::env::var("FKD_TEST_SPEED").ok().and_then(|s| s.parse().ok()).unwrap_or(2.0);
+    let path = figure8();
+    let (x0, y0, h0, _) = path.at(0.0);
+    let mut car = car_at(x0, y0, h0);
+    let cfg = OptimizerConfig::defaults();
+    let mut f = PathFollower::new(Box::new(model), path.clone(), speed, &cfg).unwrap();
+    let tr = run(&mut f, &mut car, (1.1 * path.length / speed / TAU) as usize, 1);
+    let (max, mean) = deviation(&tr, &path, (3.0 / TAU) as usize);
+    let it = tr.iterations.iter().map(|&i| i as f64).sum::<f64>() / tr.iterations.len() as f64;
+    eprintln!(
+        "FKD model {}, {speed} m/s: max deviation {max:.3} m, mean {mean:.3} m after 3 s; mean iterations {it:.2}",
+        file.display()
+    );
+    assert!(max < 0.3 && mean < 0.1, "max deviation {max}, mean {mean}");
+}
