@@ -60,6 +60,7 @@ pub struct ConnectConfig {
     pub n_min: usize,
     pub n_max: usize,
     pub n_search_step: usize,
+    pub max_knots: usize,
     pub cold_horizons_s: Vec<f64>,
     pub w_position: f64,
     pub w_heading: f64,
@@ -208,6 +209,12 @@ impl OptimizerConfig {
             c.n_min as f64,
             c.n_min >= 1 && c.n_min <= c.n_max,
             "expected 1 <= n_min <= n_max",
+        )?;
+        check(
+            "optimizer.connect.max_knots",
+            c.max_knots as f64,
+            c.max_knots >= 2 && c.max_knots <= MAX_STEPS,
+            "expected 2 <= max_knots <= 100",
         )?;
         check("optimizer.connect.n_max", c.n_max as f64, c.n_max <= MAX_STEPS, "expected n_max <= 100 (MAX_STEPS)")?;
         check(

@@ -19,7 +19,10 @@
 //! by the elapsed steps `k` (its horizon becomes `n₀ = n_best − k`, at least `n_min`) and solves the horizons
 //! `n₀ − n_search_step`, `n₀`, `n₀ + n_search_step` warm-started from it (truncated, or padded with its last
 //! control), plus `n₀` from a fresh arc seed (so a bad local minimum is left when a better one appears). The
-//! lowest total cost wins. `Plan::iterations` counts the Gauss-Newton iterations of all of them.
+//! lowest total cost wins. `Plan::iterations` counts the Gauss-Newton iterations of all of them. A horizon
+//! longer than `max_knots` steps is parametrized by `max_knots` knots, linearly interpolated
+//! ([`Horizon`]): the Jacobian stays at `2 max_knots + 1` candidates (41) and `JᵀJ` at 40 × 40 whatever
+//! `n` is (warm starts are the shifted plan sampled at the knots).
 //!
 //! **Done.** Within `done_position_m`, `done_heading_rad` (mod 2π) and slower than `done_speed_mps`, the
 //! plan is `hold_steps` zero controls with status [`PlanStatus::Done`]; it stays done until the car is
@@ -28,7 +31,7 @@
 use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{ConnectConfig, LimitsConfig, OptimizerConfig, SolverConfig};
-use crate::nls::{shift_params, Engine, Mapping, Objective};
+use crate::nls::{Engine, Horizon, Mapping, Objective};
 use crate::{check_history, ForwardModel, Plan, PlanError, PlanStatus, Planner, HISTORY};
 
 const FINAL_ROWS: usize = 6;
@@ -141,13 +144,12 @@ pub struct Connector {
     solver: SolverConfig,
     map: Mapping,
     tau_s: f64,
-    /// The last best plan: its horizon and parameters, and its origin time.
+    /// The last best plan: its horizon and controls, and its origin time.
     best_n: usize,
-    params: Vec<f64>,
+    prev_controls: Vec<Control>,
     prev_t_ns: Option<u64>,
     start: Vec<f64>,
     cand_n: Vec<(usize, bool)>,
-    out_params: Vec<f64>,
     out_controls: Vec<Control>,
     out_states: Vec<State>,
     done: bool,
@@ -183,11 +185,10 @@ impl Connector {
             solver,
             tau_s,
             best_n: 0,
-            params: vec![0.0; 2 * MAX_STEPS],
+            prev_controls: vec![Control::default(); MAX_STEPS],
             prev_t_ns: None,
             start: vec![0.0; 2 * MAX_STEPS],
             cand_n: Vec::with_capacity(16),
-            out_params: vec![0.0; 2 * MAX_STEPS],
             out_controls: vec![Control::default(); MAX_STEPS],
             out_states: vec![State::default(); MAX_STEPS],
             done: false,
@@ -222,8 +223,9 @@ impl Connector {
             && (xi.vx - self.goal.v).abs() < self.cfg.done_speed_mps
     }
 
-    /// The arc seed of `n` steps from `xi` (see the module doc) into `self.start`.
-    fn arc_seed(&mut self, xi: &State, n: usize) {
+    /// The arc seed of horizon `hz` from `xi` (see the module doc) into `self.start`.
+    fn arc_seed(&mut self, xi: &State, hz: Horizon) {
+        let n = hz.n;
         let (s, c) = xi.theta.sin_cos();
         let (gx, gy) = (self.goal.x - xi.x, self.goal.y - xi.y);
         let (dx, dy) = (c * gx + s * gy, -s * gx + c * gy);
@@ -232,23 +234,25 @@ impl Connector {
         let kappa = if d2 > 1e-9 { (2.0 * dy / d2).clamp(-kmax, kmax) } else { 0.0 };
         let phi = 2.0 * dy.atan2(dx);
         let length = if kappa.abs() < 1e-6 { d2.sqrt() } else { (phi / kappa).abs() };
-        let shape: f64 = (0..n).map(|i| (std::f64::consts::PI * (i as f64 + 0.5) / n as f64).sin()).sum();
+        let pi = std::f64::consts::PI;
+        let shape: f64 = (0..n).map(|i| (pi * (i as f64 + 0.5) / n as f64).sin()).sum();
         let v_peak = (length / (self.tau_s * shape)).min(0.9 * self.map.v_max);
-        for i in 0..n {
-            let v = v_peak * (std::f64::consts::PI * (i as f64 + 0.5) / n as f64).sin();
+        for j in 0..hz.knots {
+            let v = v_peak * (pi * (hz.knot_step(j) + 0.5) / n as f64).sin();
             let (p, q) = self.map.params(Control { v, omega: v * kappa }, self.solver.param_clip);
-            self.start[2 * i] = p;
-            self.start[2 * i + 1] = q;
+            self.start[2 * j] = p;
+            self.start[2 * j + 1] = q;
         }
     }
 
-    /// The shifted last plan, truncated or padded to `n` steps, into `self.start`.
-    fn warm_seed(&mut self, n0: usize, n: usize) {
-        let clip = self.solver.param_clip;
-        for i in 0..n {
-            let j = i.min(n0 - 1);
-            self.start[2 * i] = self.params[2 * j].clamp(-clip, clip);
-            self.start[2 * i + 1] = self.params[2 * j + 1].clamp(-clip, clip);
+    /// The last plan shifted by `k` steps (padded with its last control), sampled at the knots of `hz`,
+    /// into `self.start`.
+    fn warm_seed(&mut self, k: usize, hz: Horizon) {
+        for j in 0..hz.knots {
+            let i = (hz.knot_step(j).round() as usize + k).min(self.best_n - 1);
+            let (p, q) = self.map.params(self.prev_controls[i], self.solver.param_clip);
+            self.start[2 * j] = p;
+            self.start[2 * j + 1] = q;
         }
     }
 
@@ -296,10 +300,8 @@ impl Planner for Connector {
             }
             _ => None,
         };
-        let mut n0 = 0;
         if let Some(k) = warm {
-            shift_params(&mut self.params[..2 * self.best_n], k);
-            n0 = (self.best_n - k).clamp(n_min, n_max);
+            let n0 = (self.best_n - k).clamp(n_min, n_max);
             let step = self.cfg.n_search_step;
             for n in [n0.saturating_sub(step).max(n_min), n0, (n0 + step).min(n_max)] {
                 if !self.cand_n.iter().any(|&(m, w)| m == n && w) {
@@ -323,12 +325,12 @@ impl Planner for Connector {
         let mut last_err = None;
         for idx in 0..self.cand_n.len() {
             let (n, is_warm) = self.cand_n[idx];
-            if is_warm {
-                self.warm_seed(n0, n);
-            } else {
-                self.arc_seed(&xi, n);
+            let hz = Horizon::with_max_knots(n, self.cfg.max_knots);
+            match warm {
+                Some(k) if is_warm => self.warm_seed(k, hz),
+                _ => self.arc_seed(&xi, hz),
             }
-            let solved = match self.engine.solve(&obj, self.map, n, &self.start[..2 * n], &self.solver) {
+            let solved = match self.engine.solve(&obj, self.map, hz, &self.start[..hz.params()], &self.solver) {
                 Ok(s) => s,
                 Err(e) => {
                     last_err = Some(e);
@@ -340,7 +342,6 @@ impl Planner for Connector {
             let total = solved.cost + time * time;
             if best.is_none_or(|b| total < b.0) {
                 let e = &self.engine;
-                self.out_params[..2 * n].copy_from_slice(&e.best_params[..2 * n]);
                 self.out_controls[..n].copy_from_slice(&e.best_controls[..n]);
                 self.out_states[..n].copy_from_slice(&e.best_states[..n]);
                 best = Some((total, n, solved.cost, solved.status));
@@ -356,7 +357,7 @@ impl Planner for Connector {
             return Err(PlanError::NonFinitePlan("the best plan has a non-finite control or state".into()));
         }
         self.best_n = n;
-        self.params[..2 * n].copy_from_slice(&self.out_params[..2 * n]);
+        self.prev_controls[..n].copy_from_slice(&self.out_controls[..n]);
         self.prev_t_ns = Some(t_origin_ns);
         out.controls.extend_from_slice(&self.out_controls[..n]);
         out.predicted.extend_from_slice(&self.out_states[..n]);

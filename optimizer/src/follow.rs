@@ -25,7 +25,7 @@ use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
-use crate::nls::{shift_params, Engine, Mapping, Objective, Solved};
+use crate::nls::{shift_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 
 /// Residual rows per step of the following objective.
@@ -272,7 +272,7 @@ impl Planner for PathFollower {
         self.engine.history[0] = *history;
         let obj = FollowObjective { reference: &self.reference, v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
         let n = self.n;
-        let solved = match self.engine.solve(&obj, self.map, n, &self.params, &self.solver) {
+        let solved = match self.engine.solve(&obj, self.map, Horizon::per_step(n), &self.params, &self.solver) {
             Ok(s) => s,
             Err(e) => {
                 self.prev_t_ns = None;

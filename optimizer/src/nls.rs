@@ -82,11 +82,62 @@ impl Mapping {
     }
 }
 
+/// A horizon of `n` steps whose controls are given at `knots` points (`knots == n`: one per step) and
+/// interpolated linearly in between (in parameter space, so they stay within the limits). Long horizons
+/// with few knots keep the Jacobian's batch (`2 knots + 1` candidates) and `JᵀJ` small.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Horizon {
+    pub n: usize,
+    pub knots: usize,
+}
+
+impl Horizon {
+    pub fn per_step(n: usize) -> Self {
+        Self { n, knots: n }
+    }
+
+    /// At most `max_knots` knots (at least 2, and never more than `n`).
+    pub fn with_max_knots(n: usize, max_knots: usize) -> Self {
+        Self { n, knots: n.min(max_knots.max(2)) }
+    }
+
+    /// Number of parameters (2 per knot).
+    pub fn params(&self) -> usize {
+        2 * self.knots
+    }
+
+    /// The (fractional) step of knot `j`.
+    pub fn knot_step(&self, j: usize) -> f64 {
+        if self.knots <= 1 {
+            0.0
+        } else {
+            j as f64 * (self.n - 1) as f64 / (self.knots - 1) as f64
+        }
+    }
+
+    /// Per-step parameters (`2n`) from knot parameters (`2 knots`).
+    pub fn expand(&self, kp: &[f64], out: &mut [f64]) {
+        if self.knots == self.n {
+            out[..2 * self.n].copy_from_slice(&kp[..2 * self.n]);
+            return;
+        }
+        let scale = (self.knots - 1) as f64 / (self.n - 1) as f64;
+        for i in 0..self.n {
+            let f = i as f64 * scale;
+            let j = (f.floor() as usize).min(self.knots - 2);
+            let t = f - j as f64;
+            out[2 * i] = kp[2 * j] + t * (kp[2 * j + 2] - kp[2 * j]);
+            out[2 * i + 1] = kp[2 * j + 1] + t * (kp[2 * j + 3] - kp[2 * j + 1]);
+        }
+    }
+}
+
 /// A least-squares objective over one candidate's rollout.
 pub trait Objective {
     /// Residual rows for a horizon of `n` steps.
     fn rows(&self, n: usize) -> usize;
-    /// Writes the residuals of a candidate: its parameters (`2n`), its controls and its predicted states (`n`).
+    /// Writes the residuals of a candidate: its per-step parameters (`2n`), its controls and its predicted
+    /// states (`n`).
     fn residuals(&self, params: &[f64], controls: &[Control], states: &[State], out: &mut [f64]);
 }
 
@@ -110,6 +161,7 @@ pub struct Engine {
     states: Vec<State>,
     res: Vec<f64>,
     scratch: Vec<f64>,
+    pq: Vec<f64>,
     last_params: Vec<f64>,
     last_res: Vec<f64>,
     have_last: bool,
@@ -134,6 +186,7 @@ impl Engine {
             states: vec![State::default(); cand * MAX_STEPS],
             res: vec![0.0; cand * rows],
             scratch: vec![0.0; 2 * MAX_STEPS],
+            pq: vec![0.0; 2 * MAX_STEPS],
             last_params: vec![0.0; 2 * MAX_STEPS],
             last_res: vec![0.0; rows],
             have_last: false,
@@ -158,7 +211,7 @@ impl Engine {
     fn keep_if_best(&mut self, params: &[f64], cand: usize, n: usize, cost: f64) {
         if cost < self.best_cost {
             self.best_cost = cost;
-            self.best_params[..2 * n].copy_from_slice(params);
+            self.best_params[..params.len()].copy_from_slice(params);
             self.best_controls[..n].copy_from_slice(&self.controls[cand * n..(cand + 1) * n]);
             self.best_states[..n].copy_from_slice(&self.states[cand * n..(cand + 1) * n]);
         }
@@ -169,19 +222,22 @@ impl Engine {
         &mut self,
         obj: &O,
         map: &Mapping,
-        n: usize,
+        hz: Horizon,
         params: &[f64],
         max_evals: u32,
     ) -> Result<(), ArgminError> {
+        let n = hz.n;
         let rows = obj.rows(n);
-        if self.have_last && self.last_params[..2 * n] == *params {
+        let m = hz.params();
+        if self.have_last && self.last_params[..m] == *params {
             return Ok(());
         }
         if self.evaluations >= max_evals {
             return Err(ArgminError::msg("evaluation budget spent"));
         }
         self.evaluations += 1;
-        map.controls(params, &mut self.controls[..n]);
+        hz.expand(params, &mut self.pq);
+        map.controls(&self.pq[..2 * n], &mut self.controls[..n]);
         let finite = match self.model.rollout(&self.history, &self.controls[..n], n, &mut self.states[..n]) {
             Ok(()) => true,
             Err(ModelError::NonFinite { .. }) => false,
@@ -192,30 +248,31 @@ impl Engine {
             }
         };
         let out = &mut self.last_res[..rows];
-        obj.residuals(params, &self.controls[..n], &self.states[..n], out);
+        obj.residuals(&self.pq[..2 * n], &self.controls[..n], &self.states[..n], out);
         if finite && out.iter().all(|r| r.is_finite()) && self.states[..n].iter().all(State::is_finite) {
             let cost = out.iter().map(|r| r * r).sum();
             self.keep_if_best(params, 0, n, cost);
         } else {
             out.fill(PENALTY);
         }
-        self.last_params[..2 * n].copy_from_slice(params);
+        self.last_params[..m].copy_from_slice(params);
         self.have_last = true;
         Ok(())
     }
 
-    /// The `2n + 1` candidates of a forward-difference Jacobian in one rollout call; residuals of candidate
-    /// `b` in `res[b * rows..(b + 1) * rows]`.
+    /// The `2 knots + 1` candidates of a forward-difference Jacobian in one rollout call; residuals of
+    /// candidate `b` in `res[b * rows..(b + 1) * rows]`.
     pub fn jacobian_rollout<O: Objective>(
         &mut self,
         obj: &O,
         map: &Mapping,
-        n: usize,
+        hz: Horizon,
         params: &[f64],
         h: f64,
     ) -> Result<(), ModelError> {
+        let n = hz.n;
         let rows = obj.rows(n);
-        let m = 2 * n;
+        let m = hz.params();
         let batch = m + 1;
         for b in 0..batch {
             let pp = &mut self.scratch[..m];
@@ -223,7 +280,8 @@ impl Engine {
             if b > 0 {
                 pp[b - 1] += h;
             }
-            map.controls(pp, &mut self.controls[b * n..(b + 1) * n]);
+            hz.expand(pp, &mut self.pq);
+            map.controls(&self.pq[..2 * n], &mut self.controls[b * n..(b + 1) * n]);
         }
         self.model.rollout(&self.history, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
         for b in 0..batch {
@@ -232,8 +290,9 @@ impl Engine {
             if b > 0 {
                 pp[b - 1] += h;
             }
+            hz.expand(pp, &mut self.pq);
             obj.residuals(
-                pp,
+                &self.pq[..2 * n],
                 &self.controls[b * n..(b + 1) * n],
                 &self.states[b * n..(b + 1) * n],
                 &mut self.res[b * rows..(b + 1) * rows],
@@ -254,13 +313,14 @@ impl Engine {
         &mut self,
         obj: &O,
         map: &Mapping,
-        n: usize,
+        hz: Horizon,
         params: &[f64],
         h: f64,
     ) -> Result<DMatrix<f64>, ArgminError> {
+        let n = hz.n;
         let rows = obj.rows(n);
         self.jacobians += 1;
-        if let Err(e) = self.jacobian_rollout(obj, map, n, params, h) {
+        if let Err(e) = self.jacobian_rollout(obj, map, hz, params, h) {
             let msg = e.to_string();
             if !matches!(e, ModelError::NonFinite { .. }) {
                 self.model_error = Some(e);
@@ -270,16 +330,16 @@ impl Engine {
         let cost = self.res[..rows].iter().map(|r| r * r).sum();
         self.keep_if_best(params, 0, n, cost);
         let res = &self.res;
-        Ok(DMatrix::from_fn(rows, 2 * n, |r, j| (res[(j + 1) * rows + r] - res[r]) / h))
+        Ok(DMatrix::from_fn(rows, hz.params(), |r, j| (res[(j + 1) * rows + r] - res[r]) / h))
     }
 
-    /// Minimizes `obj` over `n` steps from the parameters `p0` (`2n`). The best point is left in
-    /// `best_params`, `best_controls`, `best_states`.
+    /// Minimizes `obj` over the horizon `hz` from the knot parameters `p0` (`2 knots`). The best point is
+    /// left in `best_params` (knots), `best_controls`, `best_states` (`n` each).
     pub fn solve<O: Objective>(
         &mut self,
         obj: &O,
         map: Mapping,
-        n: usize,
+        hz: Horizon,
         p0: &[f64],
         cfg: &SolverConfig,
     ) -> Result<Solved, PlanError> {
@@ -289,7 +349,8 @@ impl Engine {
             .rho(cfg.backtrack_rho)
             .map_err(argmin_err)?;
         let solver = GaussNewtonLS::new(ls).with_tolerance(cfg.tolerance).map_err(argmin_err)?;
-        let op = Nls { eng: RefCell::new(self), obj, map, n, h: cfg.fd_step, max_evals: cfg.max_evaluations };
+        let n = hz.n;
+        let op = Nls { eng: RefCell::new(self), obj, map, hz, h: cfg.fd_step, max_evals: cfg.max_evaluations };
         let init = DVector::from_column_slice(p0);
         type St = IterState<DVector<f64>, DVector<f64>, DMatrix<f64>, (), (), f64>;
         let exec: Executor<_, _, St> = Executor::new(op, solver);
@@ -326,7 +387,7 @@ struct Nls<'a, O: Objective> {
     eng: RefCell<&'a mut Engine>,
     obj: &'a O,
     map: Mapping,
-    n: usize,
+    hz: Horizon,
     h: f64,
     max_evals: u32,
 }
@@ -337,8 +398,8 @@ impl<O: Objective> Operator for Nls<'_, O> {
 
     fn apply(&self, p: &DVector<f64>) -> Result<DVector<f64>, ArgminError> {
         let mut e = self.eng.borrow_mut();
-        e.evaluate(self.obj, &self.map, self.n, p.as_slice(), self.max_evals)?;
-        Ok(DVector::from_column_slice(&e.last_res[..self.obj.rows(self.n)]))
+        e.evaluate(self.obj, &self.map, self.hz, p.as_slice(), self.max_evals)?;
+        Ok(DVector::from_column_slice(&e.last_res[..self.obj.rows(self.hz.n)]))
     }
 }
 
@@ -347,7 +408,7 @@ impl<O: Objective> Jacobian for Nls<'_, O> {
     type Jacobian = DMatrix<f64>;
 
     fn jacobian(&self, p: &DVector<f64>) -> Result<DMatrix<f64>, ArgminError> {
-        self.eng.borrow_mut().jacobian(self.obj, &self.map, self.n, p.as_slice(), self.h)
+        self.eng.borrow_mut().jacobian(self.obj, &self.map, self.hz, p.as_slice(), self.h)
     }
 }
 
@@ -406,7 +467,7 @@ mod tests {
         let n = params.len() / 2;
         let mut e = Engine::new(model, 8);
         e.history = [[s0; HISTORY]];
-        let j_fd = e.jacobian(&AllStates, &MAP, n, params, h_fd).unwrap();
+        let j_fd = e.jacobian(&AllStates, &MAP, Horizon::per_step(n), params, h_fd).unwrap();
         let rows = AllStates.rows(n);
         let mut j_cd = DMatrix::zeros(rows, 2 * n);
         let mut r = vec![vec![0.0; rows]; 2];
@@ -416,7 +477,7 @@ mod tests {
                 pp.copy_from_slice(params);
                 pp[j] += sign * h_cd;
                 e.begin();
-                e.evaluate(&AllStates, &MAP, n, &pp, 10).unwrap();
+                e.evaluate(&AllStates, &MAP, Horizon::per_step(n), &pp, 10).unwrap();
                 r[k].copy_from_slice(&e.last_res[..rows]);
             }
             for i in 0..rows {

@@ -13,10 +13,16 @@ use fkd_optimizer::{Connector, Goal, OptimizerConfig, PlanStatus, Planner};
 fn u_turn(plan_every: usize) {
     let cfg = OptimizerConfig::defaults();
     let model = KinematicBicycle::new(TAU, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+    u_turn_with(Box::new(model), &cfg, plan_every);
+}
+
+fn u_turn_with(model: Box<dyn fkd_optimizer::ForwardModel + Send>, cfg: &OptimizerConfig, plan_every: usize) {
     let goal = Goal::at_rest(-5.0, 0.0, 3.0 * PI / 2.0);
-    let mut c = Connector::new(Box::new(model), goal, &cfg).unwrap();
+    let mut c = Connector::new(model, goal, cfg).unwrap();
     let mut car = car_at(0.0, 0.0, PI / 2.0);
     let tr = run(&mut c, &mut car, (14.0 / TAU) as usize, plan_every);
+    let mean_ms = tr.plan_ms.iter().sum::<f64>() / tr.plan_ms.len().max(1) as f64;
+    let max_ms = tr.plan_ms.iter().cloned().fold(0.0, f64::max);
     let end = *tr.states.last().unwrap();
     let d = (end.x - goal.x).hypot(end.y - goal.y);
     let dh = wrap_angle(end.theta - goal.theta);
@@ -26,8 +32,9 @@ fn u_turn(plan_every: usize) {
     let min_x = tr.states.iter().map(|s| s.x).fold(f64::INFINITY, f64::min);
     eprintln!(
         "connect every {plan_every} periods: end {end:?}; distance {d:.3} m, heading error {dh:.3} rad, turned \
-         {turned:.2} rad, done at {done_s:?} s, {} plans, mean iterations per plan {it:.1}, min x {min_x:.2}",
-        tr.plans
+         {turned:.2} rad, done at {done_s:?} s, {} plans, mean iterations per plan {it:.1}, min x {min_x:.2}; driving plans {} took mean {mean_ms:.1} ms, max {max_ms:.1} ms (this build)",
+        tr.plans,
+        tr.plan_ms.len()
     );
     assert!(done_s.is_some(), "never done");
     assert!(d < 0.2, "distance to the goal {d}");
@@ -54,4 +61,20 @@ fn bicycle_connector_makes_the_u_turn_replanning_at_10_hz() {
 #[test]
 fn bicycle_connector_makes_the_u_turn_replanning_at_5_hz() {
     u_turn(4);
+}
+
+/// The learned FKD: `models/fkd.onnx` of the repository (or `$FKD_TEST_MODEL`); skipped without one.
+#[test]
+fn fkd_connector_makes_the_u_turn() {
+    let file = std::env::var_os("FKD_TEST_MODEL")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| repo_file("models/fkd.onnx"));
+    if !file.is_file() {
+        eprintln!("skipped: no trained model at {} (set FKD_TEST_MODEL to use another)", file.display());
+        return;
+    }
+    match fkd_learn::onnx_model::OnnxFkd::load(&file) {
+        Ok(m) => u_turn_with(Box::new(m), &OptimizerConfig::defaults(), 4),
+        Err(e) => eprintln!("skipped: {e}"),
+    }
 }

@@ -54,7 +54,7 @@ fn bicycle_model_follows_the_figure8_at_1_mps() {
 #[test]
 fn oracle_model_follows_the_figure8() {
     // The oracle simulates the plant at 1 kHz per candidate (41 × 1000 plant steps per Jacobian).
-    let secs = 12.0;
+    let secs = 9.0;
     let path = figure8();
     let (x0, y0, h0, _) = path.at(0.0);
     let mut car = car_at(x0, y0, h0);

@@ -42,6 +42,8 @@ pub struct Trace {
     pub iterations: Vec<u32>,
     pub done_at: Option<usize>,
     pub controls: Vec<Control>,
+    /// Wall time of each plan that was not Done [ms] (this build, this machine: not a benchmark).
+    pub plan_ms: Vec<f64>,
 }
 
 /// Runs `steps` control periods; the planner is asked every `plan_every` periods.
@@ -49,11 +51,16 @@ pub fn run(planner: &mut dyn Planner, car: &mut SimCar, steps: usize, plan_every
     let mut hist = [car.state(); HISTORY];
     let mut plan = Plan::new();
     let mut active: Option<(usize, Plan)> = None;
-    let mut tr = Trace { states: vec![], plans: 0, iterations: vec![], done_at: None, controls: vec![] };
+    let mut tr =
+        Trace { states: vec![], plans: 0, iterations: vec![], done_at: None, controls: vec![], plan_ms: vec![] };
     for k in 0..steps {
         let t = 1_000_000_000 + k as u64 * TAU_NS;
         if k % plan_every == 0 {
+            let t0 = std::time::Instant::now();
             planner.plan(&hist, t, &mut plan).expect("plan");
+            if plan.status != PlanStatus::Done {
+                tr.plan_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+            }
             tr.plans += 1;
             tr.iterations.push(plan.iterations);
             if plan.status == PlanStatus::Done && tr.done_at.is_none() {
