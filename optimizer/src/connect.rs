@@ -373,3 +373,92 @@ impl Planner for Connector {
         self.done = false;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_learn::model::KinematicBicycle;
+    use proptest::prelude::*;
+    use std::f64::consts::PI;
+
+    fn connector(goal: Goal) -> Connector {
+        let cfg = OptimizerConfig::defaults();
+        let m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+        Connector::new(Box::new(m), goal, &cfg).unwrap()
+    }
+
+    #[test]
+    fn headings_compare_modulo_two_pi_and_done_holds_until_pushed_away() {
+        let mut c = connector(Goal::at_rest(-5.0, 0.0, 3.0 * PI / 2.0));
+        let mut plan = Plan::new();
+        for theta in [-PI / 2.0, 3.0 * PI / 2.0, 3.0 * PI / 2.0 + 4.0 * PI, -PI / 2.0 - 0.05] {
+            c.reset();
+            let s = State { x: -5.03, y: 0.02, theta, ..Default::default() };
+            c.plan(&[s; HISTORY], 0, &mut plan).unwrap();
+            assert_eq!(plan.status, PlanStatus::Done, "theta {theta}");
+            assert_eq!(plan.controls.len(), 10);
+            assert!(plan.controls.iter().all(|u| *u == Control::default()));
+            assert!(plan.predicted.iter().all(|p| p.x == s.x && p.vx == 0.0));
+        }
+        // Pushed 0.2 m (within the release radius): still done; 0.5 m: drives back.
+        let s = State { x: -5.2, y: 0.0, theta: -PI / 2.0, ..Default::default() };
+        c.plan(&[s; HISTORY], 1, &mut plan).unwrap();
+        assert_eq!(plan.status, PlanStatus::Done);
+        let s = State { x: -5.5, y: 0.0, theta: -PI / 2.0, ..Default::default() };
+        c.plan(&[s; HISTORY], 2, &mut plan).unwrap();
+        assert_ne!(plan.status, PlanStatus::Done);
+        assert!(!plan.controls.is_empty() && plan.controls.len() <= MAX_STEPS);
+        // Wrong heading at the right place, or moving: not done.
+        let mut c = connector(Goal::at_rest(0.0, 0.0, 0.0));
+        c.plan(&[State { theta: 0.5, ..Default::default() }; HISTORY], 0, &mut plan).unwrap();
+        assert_ne!(plan.status, PlanStatus::Done);
+        c.reset();
+        c.plan(&[State { vx: 0.5, ..Default::default() }; HISTORY], 0, &mut plan).unwrap();
+        assert_ne!(plan.status, PlanStatus::Done);
+    }
+
+    #[test]
+    fn the_first_plan_reaches_the_goal_in_the_model() {
+        let goal = Goal::at_rest(-5.0, 0.0, 3.0 * PI / 2.0);
+        let mut c = connector(goal);
+        let mut plan = Plan::new();
+        c.plan(&[State { theta: PI / 2.0, ..Default::default() }; HISTORY], 0, &mut plan).unwrap();
+        let f = plan.predicted.last().unwrap();
+        let d = (f.x - goal.x).hypot(f.y - goal.y);
+        assert!(d < 0.1 && wrap_angle(f.theta - goal.theta).abs() < 0.1 && f.vx.abs() < 0.1, "{f:?}");
+        // A left U-turn of about 7.9 m at <= 6 m/s with soft acceleration limits: a few seconds.
+        let t = plan.controls.len() as f64 * 0.05;
+        assert!((2.0..=5.0).contains(&t), "horizon {t} s");
+        assert!(plan.cost.is_finite() && plan.cost > (0.1 * t).powi(2) - 1e-9);
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(16))]
+
+        #[test]
+        fn every_connector_plan_respects_the_limits(
+            gx in -6.0..6.0f64, gy in -6.0..6.0f64, gth in -4.0..4.0f64,
+            v0 in 0.0..3.0f64, w0 in -1.0..1.0f64, replans in 1usize..3,
+        ) {
+            let cfg = OptimizerConfig::defaults();
+            let mut c = connector(Goal::at_rest(gx, gy, gth));
+            let mut hist = [State { vx: v0, omega: w0, ..Default::default() }; HISTORY];
+            let mut plan = Plan::new();
+            for k in 0..replans {
+                c.plan(&hist, k as u64 * 200_000_000, &mut plan).unwrap();
+                prop_assert!(!plan.controls.is_empty() && plan.controls.len() <= MAX_STEPS);
+                prop_assert_eq!(plan.controls.len(), plan.predicted.len());
+                for u in &plan.controls {
+                    prop_assert!(u.v >= cfg.connect.v_min_mps && u.v <= cfg.limits.v_max_mps, "{:?}", u);
+                    prop_assert!(u.omega.abs() <= u.v.abs() * cfg.limits.kappa_max() + 1e-12, "{:?}", u);
+                }
+                if plan.predicted.len() > 4 {
+                    hist.copy_within(4.., 0);
+                    for i in 0..4 {
+                        hist[HISTORY - 4 + i] = plan.predicted[i];
+                    }
+                }
+            }
+        }
+    }
+}

@@ -562,6 +562,28 @@ mod tests {
     }
 
     #[test]
+    fn knots_interpolate_and_per_step_is_the_identity() {
+        let hz = Horizon::with_max_knots(100, 20);
+        assert_eq!((hz.knots, hz.params()), (20, 40));
+        let kp: Vec<f64> = (0..40).map(|i| if i % 2 == 0 { i as f64 } else { -(i as f64) }).collect();
+        let mut out = vec![0.0; 200];
+        hz.expand(&kp, &mut out);
+        // The first and last steps are the first and last knots; in between, linear.
+        assert_eq!((out[0], out[1]), (0.0, -1.0));
+        assert!((out[198] - 38.0).abs() < 1e-12 && (out[199] + 39.0).abs() < 1e-12);
+        for i in 1..100 {
+            let f = i as f64 * 19.0 / 99.0;
+            assert!((out[2 * i] - 2.0 * f).abs() < 1e-9, "step {i}");
+        }
+        let hz = Horizon::with_max_knots(12, 20);
+        assert_eq!(hz, Horizon::per_step(12));
+        let kp: Vec<f64> = (0..24).map(f64::from).collect();
+        let mut out = vec![0.0; 24];
+        hz.expand(&kp, &mut out);
+        assert_eq!(out, kp);
+    }
+
+    #[test]
     fn shift_drops_the_past_and_pads_with_the_last_control() {
         let mut p: Vec<f64> = (0..10).map(f64::from).collect(); // 5 pairs (0,1) (2,3) ... (8,9)
         shift_params(&mut p, 2);
