@@ -10,6 +10,10 @@
 //! Model: `models/fkd.onnx` of the repository, else `/tmp/models/fkd.onnx`, else `$FKD_MODEL`; without one
 //! the FKD rows are skipped with a message.
 //!
+//! Last, the connector (eq. 9) on the U-turn (0, 0, π/2) → (−5, 0, 3π/2) at rest, replanning every 0.2 s:
+//! histories recorded from the plant driven by the bicycle connector, replayed (the first plan of each run is
+//! the cold start over every horizon of `cold_horizons_s`), p50 / p99 / max per plan.
+//!
 //! `cargo bench -p fkd-optimizer --bench cycle` (add `-- --quick` for a shorter criterion run).
 
 use std::alloc::{GlobalAlloc, Layout, System};
@@ -25,7 +29,7 @@ use fkd_common::{Control, State};
 use fkd_executor::core::ExecutorConfig;
 use fkd_learn::model::{ForwardModel, KinematicBicycle};
 use fkd_learn::onnx_model::OnnxFkd;
-use fkd_optimizer::{OptimizerConfig, PathFollower, Plan, Planner, SimCar, HISTORY};
+use fkd_optimizer::{Connector, Goal, OptimizerConfig, PathFollower, Plan, PlanStatus, Planner, SimCar, HISTORY};
 use fkd_sim::SimParams;
 
 struct Counting;
@@ -90,6 +94,80 @@ fn record(path: &Path, cfg: &OptimizerConfig) -> Vec<[State; HISTORY]> {
         }
     }
     out
+}
+
+fn sim_car(x: f64, y: f64, theta: f64) -> SimCar {
+    let file = ConfigFile::builtin();
+    let mut p = SimParams::from_config(&file).unwrap();
+    (p.initial_x, p.initial_y, p.initial_theta) = (x, y, theta);
+    let e: ExecutorConfig = file.section("executor").unwrap();
+    let c: Calibration = file.section("calibration").unwrap();
+    SimCar::new(&p, e, c, TAU)
+}
+
+const GOAL: Goal = Goal { x: -5.0, y: 0.0, theta: 3.0 * std::f64::consts::PI / 2.0, v: 0.0 };
+const CONNECT_EVERY: usize = 4;
+
+/// Histories of the U-turn (one per replan, every 0.2 s) until the bicycle connector is done.
+fn record_u_turn(cfg: &OptimizerConfig) -> Vec<[State; HISTORY]> {
+    let mut car = sim_car(0.0, 0.0, std::f64::consts::FRAC_PI_2);
+    let mut c = Connector::new(Box::new(bicycle(cfg)), GOAL, cfg).unwrap();
+    let mut hist = [car.state(); HISTORY];
+    let mut plan = Plan::new();
+    let mut out = Vec::new();
+    let mut k0 = 0;
+    for k in 0..(10.0 / TAU) as usize {
+        if k % CONNECT_EVERY == 0 {
+            c.plan(&hist, k as u64 * TAU_NS, &mut plan).unwrap();
+            if plan.status == PlanStatus::Done {
+                break;
+            }
+            out.push(hist);
+            k0 = k;
+        }
+        car.step(plan.controls.get(k - k0).copied().unwrap_or_default());
+        hist.copy_within(1.., 0);
+        hist[HISTORY - 1] = car.state();
+    }
+    out
+}
+
+fn connect_report(
+    label: &str,
+    model: Box<dyn ForwardModel + Send>,
+    cfg: &OptimizerConfig,
+    hists: &[[State; HISTORY]],
+    runs: usize,
+) {
+    let mut c = Connector::new(model, GOAL, cfg).unwrap();
+    let mut plan = Plan::new();
+    let (mut t, mut cold, mut iters) = (Vec::new(), Vec::new(), 0u64);
+    for _ in 0..runs {
+        c.reset();
+        for (i, h) in hists.iter().enumerate() {
+            let s = Instant::now();
+            c.plan(h, (i * CONNECT_EVERY) as u64 * TAU_NS, &mut plan).unwrap();
+            let ms = s.elapsed().as_secs_f64() * 1e3;
+            iters += plan.iterations as u64;
+            if i == 0 {
+                cold.push(ms)
+            } else {
+                t.push(ms)
+            }
+        }
+    }
+    t.sort_by(f64::total_cmp);
+    cold.sort_by(f64::total_cmp);
+    println!(
+        "{label:<22} replans {:>4}  p50 {:>7.2} ms  p99 {:>7.2} ms  max {:>7.2} ms  cold start p50 {:.2} ms  \
+         mean iterations per plan {:.1}",
+        t.len(),
+        percentile(&t, 0.5),
+        percentile(&t, 0.99),
+        t[t.len() - 1],
+        percentile(&cold, 0.5),
+        iters as f64 / (runs * hists.len()) as f64
+    );
 }
 
 struct Replay {
@@ -169,6 +247,13 @@ fn main() {
         let m = load();
         println!("FKD model {} (ONNX Runtime {})", m.path().display(), m.library().display());
         timing_report("FKD (ort, 1 thread)", &mut Replay::new(Box::new(m), &path, &cfg, &hists), cycles);
+    }
+
+    let u = record_u_turn(&cfg);
+    println!("connector, U-turn to (-5, 0, 3 pi / 2) at rest, replanning every 0.2 s, {} plans per run", u.len());
+    connect_report("bicycle", Box::new(bicycle(&cfg)), &cfg, &u, 10);
+    if fkd_path.is_some() {
+        connect_report("FKD (ort, 1 thread)", Box::new(load()), &cfg, &u, 10);
     }
 
     let mut c = Criterion::default().configure_from_args();

@@ -211,7 +211,7 @@ impl Connector {
         self.done
     }
 
-    /// The horizon of the last plan [steps].
+    /// The horizon of the last plan, in steps.
     pub fn horizon_steps(&self) -> usize {
         self.best_n
     }

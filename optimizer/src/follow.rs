@@ -39,7 +39,7 @@ pub struct RefPoint {
     /// Continuous (unwrapped consistently with the car's heading).
     pub theta: f64,
     pub v: f64,
-    /// Progress along the path [m] (laps included) and the path's curvature there.
+    /// Progress along the path in metres (laps included) and the path's curvature there.
     pub progress: f64,
     pub kappa: f64,
 }

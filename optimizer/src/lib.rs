@@ -4,6 +4,16 @@
 //! kinematic bicycle, simulator oracle), and the baselines (IKD, pure pursuit) — is a [`Planner`]: a pure core
 //! that is given the state history at τ and the time of its newest state, and fills a [`Plan`]. The process
 //! (`fkd-optimizer`), the lockstep run and the evaluation harness all drive planners through this one trait.
+//!
+//! - [`follow::PathFollower`]: path following (paper eq. 7);
+//! - [`connect::Connector`]: optimal connectivity to a goal state (paper eq. 9);
+//! - [`oracle::SimOracle`]: the simulator's true dynamics as a [`ForwardModel`] ([`oracle::SimCar`]: the same
+//!   plant behind the executor's mapping, stepped per control period);
+//! - [`nls`]: the engine they share (reparametrization, knots, batched Jacobian, argmin Gauss-Newton);
+//! - [`config::OptimizerConfig`]: `[optimizer.limits]`, `[optimizer.solver]`, `[optimizer.follow]`,
+//!   `[optimizer.connect]`.
+//!
+//! See `optimizer/README.md` for the problems, the choices and the measured figures.
 
 pub mod config;
 pub mod connect;
