@@ -131,3 +131,24 @@ proptest! {
         let _ = EscMode::Released;
     }
 }
+
+#[test]
+fn set_state_puts_the_car_where_state_reports_it() {
+    let p = fkd_sim::SimParams::default_car();
+    let mut car = fkd_sim::Car::new(&p);
+    let s = fkd_common::State { x: 1.0, y: -2.0, theta: 7.0, vx: 2.0, vy: 0.1, omega: 0.5 };
+    car.set_state(&s, 0.2);
+    let r = car.state();
+    assert!((r.x - s.x).abs() < 1e-12 && (r.y - s.y).abs() < 1e-12, "{r:?}");
+    assert!((r.vx - s.vx).abs() < 1e-12 && (r.vy - s.vy).abs() < 1e-12 && (r.omega - s.omega).abs() < 1e-12);
+    assert!((car.heading_unwrapped() - 7.0).abs() < 1e-12);
+    assert!((r.theta - fkd_sim::plant::wrap_angle(7.0)).abs() < 1e-12);
+    assert_eq!(car.steer(), 0.2);
+    car.set_state(&s, 9.0);
+    assert_eq!(car.steer(), p.vehicle.max_steer_rad);
+    // It rolls on from there: one step at 1 kHz moves it about vx * dt along its heading.
+    car.set_state(&s, 0.0);
+    car.step();
+    let r2 = car.state();
+    assert!(((r2.x - r.x).hypot(r2.y - r.y) - 2.0e-3).abs() < 2e-4, "{r2:?}");
+}
