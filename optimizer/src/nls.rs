@@ -456,35 +456,45 @@ mod tests {
 
     const MAP: Mapping = Mapping { v_min: -1.0, v_max: 6.0, kappa_max: 1.68 };
 
-    /// The batched forward-difference Jacobian and central differences from single rollouts.
+    /// The batched forward-difference Jacobian, the same forward differences from single rollouts, and
+    /// central differences from single rollouts.
     fn both(
         model: Box<dyn ForwardModel + Send>,
         s0: State,
         params: &[f64],
         h_fd: f64,
         h_cd: f64,
-    ) -> (DMatrix<f64>, DMatrix<f64>) {
+    ) -> (DMatrix<f64>, DMatrix<f64>, DMatrix<f64>) {
         let n = params.len() / 2;
+        let hz = Horizon::per_step(n);
         let mut e = Engine::new(model, 8);
         e.history = [[s0; HISTORY]];
-        let j_fd = e.jacobian(&AllStates, &MAP, Horizon::per_step(n), params, h_fd).unwrap();
+        let j_fd = e.jacobian(&AllStates, &MAP, hz, params, h_fd).unwrap();
         let rows = AllStates.rows(n);
+        let mut single = |pp: &[f64]| -> Vec<f64> {
+            e.begin();
+            e.evaluate(&AllStates, &MAP, hz, pp, 10).unwrap();
+            e.last_res[..rows].to_vec()
+        };
+        let base = single(params);
+        let mut j_single = DMatrix::zeros(rows, 2 * n);
         let mut j_cd = DMatrix::zeros(rows, 2 * n);
-        let mut r = vec![vec![0.0; rows]; 2];
         let mut pp = params.to_vec();
         for j in 0..2 * n {
-            for (k, sign) in [1.0, -1.0].into_iter().enumerate() {
-                pp.copy_from_slice(params);
-                pp[j] += sign * h_cd;
-                e.begin();
-                e.evaluate(&AllStates, &MAP, Horizon::per_step(n), &pp, 10).unwrap();
-                r[k].copy_from_slice(&e.last_res[..rows]);
-            }
+            pp.copy_from_slice(params);
+            pp[j] += h_fd;
+            let r = single(&pp);
+            pp.copy_from_slice(params);
+            pp[j] += h_cd;
+            let rp = single(&pp);
+            pp[j] -= 2.0 * h_cd;
+            let rm = single(&pp);
             for i in 0..rows {
-                j_cd[(i, j)] = (r[0][i] - r[1][i]) / (2.0 * h_cd);
+                j_single[(i, j)] = (r[i] - base[i]) / h_fd;
+                j_cd[(i, j)] = (rp[i] - rm[i]) / (2.0 * h_cd);
             }
         }
-        (j_fd, j_cd)
+        (j_fd, j_single, j_cd)
     }
 
     /// Largest column error relative to the column's size (plus a floor for columns that are ~0).
@@ -511,7 +521,9 @@ mod tests {
             params in proptest::collection::vec(-2.0..2.0f64, 40),
         ) {
             let m = Box::new(KinematicBicycle::new(0.05, 0.324, 0.499));
-            let (fd, cd) = both(m, s0, &params, 1e-6, 1e-5);
+            let (fd, single, cd) = both(m, s0, &params, 1e-6, 1e-5);
+            // The batch is the single rollouts, candidate by candidate.
+            prop_assert!((&fd - &single).amax() <= 1e-9 * (1.0 + single.amax()));
             // f64 model, smooth in the parameters: forward differences agree to O(h) — a column out of
             // place, or a candidate rolled from the wrong controls, is off by O(1).
             let err = worst_column_error(&fd, &cd, 1e-3);
@@ -538,14 +550,13 @@ mod tests {
             // solver's step (1e-3) forward and central differences agree to a few percent, except in the
             // columns where a unit switches inside the step. A column out of place or a candidate rolled
             // from the wrong controls is off by O(1) everywhere. (Measured over 30 random MLPs: the relative
-            // Frobenius error has median 0.13 %, 90th percentile 0.16 %, max 5.5 %.)
-            let (fd, cd) = both(m, s0, &params, 1e-3, 1e-3);
+            // Frobenius error has median 0.13 %, 90th percentile 0.16 %, max 5.5 %; single columns can be
+            // far off where a unit switches.)
+            let (fd, single, cd) = both(m, s0, &params, 1e-3, 1e-3);
+            // The batch is the single rollouts, candidate by candidate (the MLP evaluates row by row).
+            prop_assert!((&fd - &single).amax() <= 1e-9 * (1.0 + single.amax()));
             let rel = (&fd - &cd).norm() / (cd.norm() + 1e-9);
             prop_assert!(rel < 0.15, "relative Frobenius error {rel}");
-            let bad = (0..fd.ncols())
-                .filter(|&j| worst_column_error(&fd.columns(j, 1).into_owned(), &cd.columns(j, 1).into_owned(), 1e-2) > 0.05)
-                .count();
-            prop_assert!(bad * 10 <= fd.ncols(), "{bad} of {} columns off by more than 5 %", fd.ncols());
         }
     }
 
