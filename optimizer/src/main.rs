@@ -58,9 +58,11 @@ fn main() {
 }
 
 fn parse_goal(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s.split(',').map(|p| p.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| {
-        format!("--goal {s}: expected X,Y,THETA (three numbers, metres and radians): {e}")
-    })?;
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("--goal {s}: expected X,Y,THETA (three numbers, metres and radians): {e}"))?;
     match v[..] {
         [x, y, t] if v.iter().all(|a| a.is_finite()) => Ok([x, y, t]),
         _ => Err(format!("--goal {s}: expected X,Y,THETA (three finite numbers), got {} value(s)", v.len())),
@@ -105,11 +107,21 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let clock = MonotonicClock;
     let what = match &task {
         Task::Follow { path, speed_mps } => {
-            format!("follow a {:.1} m path at {speed_mps} m/s{}", path.length, if laps > 0 { format!(" for {laps} laps") } else { String::new() })
+            format!(
+                "follow a {:.1} m path at {speed_mps} m/s{}",
+                path.length,
+                if laps > 0 { format!(" for {laps} laps") } else { String::new() }
+            )
         }
         Task::Reach { x, y, theta } => format!("reach ({x}, {y}, {theta} rad) at rest"),
     };
-    eprintln!("fkd-optimizer: {} ({}): {what}; {} -> {}", controller.name(), planner.name(), states.service(), plan_pub.service());
+    eprintln!(
+        "fkd-optimizer: {} ({}): {what}; {} -> {}",
+        controller.name(),
+        planner.name(),
+        states.service(),
+        plan_pub.service()
+    );
 
     // 2 s of estimates at 200 Hz; a gap over 0.1 s breaks the history (the planner waits for it to fill).
     let mut history = StateHistory::new(400, 100_000_000);
@@ -156,11 +168,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
         };
         let t0 = clock.now_ns();
-        let r = if resting {
-            Ok(rest_plan(&mut plan, &hist))
-        } else {
-            planner.plan(&hist, t_origin, &mut plan)
-        };
+        let r = if resting { Ok(rest_plan(&mut plan, &hist)) } else { planner.plan(&hist, t_origin, &mut plan) };
         let solve_ns = clock.now_ns() - t0;
         match r {
             Ok(()) => {

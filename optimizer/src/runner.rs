@@ -29,7 +29,8 @@ impl LapWatch {
         let p = self.localizer.locate(&self.path, s.x, s.y, s.theta).progress;
         let start = *self.start.get_or_insert(p);
         self.progress = p - start;
-        let target = if self.path.closed { self.laps as f64 * self.path.length } else { self.path.length - start - 0.05 };
+        let target =
+            if self.path.closed { self.laps as f64 * self.path.length } else { self.path.length - start - 0.05 };
         self.progress >= target
     }
 }

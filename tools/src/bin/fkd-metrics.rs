@@ -59,10 +59,9 @@ fn read_truth(file: &PathBuf, from: Option<f64>) -> Result<Vec<Pose>, String> {
     for (i, l) in lines.enumerate() {
         let f: Vec<&str> = l.split(',').collect();
         let num = |c: usize| -> Result<f64, String> {
-            f.get(c)
-                .and_then(|s| s.trim().parse::<f64>().ok())
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| format!("{}: line {}: column {} is not a finite number: {l:?}", file.display(), i + 2, c + 1))
+            f.get(c).and_then(|s| s.trim().parse::<f64>().ok()).filter(|v| v.is_finite()).ok_or_else(|| {
+                format!("{}: line {}: column {} is not a finite number: {l:?}", file.display(), i + 2, c + 1)
+            })
         };
         let t = num(ct)?;
         if from.is_some_and(|t0| t < t0) {
@@ -71,7 +70,11 @@ fn read_truth(file: &PathBuf, from: Option<f64>) -> Result<Vec<Pose>, String> {
         out.push(Pose { t_ns: (t * 1e9).round() as u64, x: num(cx)?, y: num(cy)?, theta: num(ch)? });
     }
     if out.len() < 2 {
-        return Err(format!("{}: fewer than 2 samples{}", file.display(), if from.is_some() { " after --from" } else { "" }));
+        return Err(format!(
+            "{}: fewer than 2 samples{}",
+            file.display(),
+            if from.is_some() { " after --from" } else { "" }
+        ));
     }
     Ok(out)
 }
@@ -80,7 +83,10 @@ fn run(a: Args) -> Result<bool, Box<dyn std::error::Error>> {
     let path = Path::from_csv(&a.path, 0.05)?;
     let trace = read_truth(&a.truth, a.from)?;
     let m = lap_metrics(&path, &trace, a.fail_distance, Localizer::new(1.0, 2.0));
-    println!("{:>4} {:>9} {:>13} {:>15} {:>15}", "lap", "time [s]", "Hausdorff [m]", "mean dist. [m]", "p95 lateral [m]");
+    println!(
+        "{:>4} {:>9} {:>13} {:>15} {:>15}",
+        "lap", "time [s]", "Hausdorff [m]", "mean dist. [m]", "p95 lateral [m]"
+    );
     for l in &m.laps {
         println!(
             "{:>4} {:>9.2} {:>13.3} {:>15.3} {:>15.3}",
