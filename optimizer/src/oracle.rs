@@ -71,6 +71,7 @@ impl SimCar {
     pub fn step(&mut self, c: Control) {
         self.queue.controls[0] = c;
         self.queue.t_start_ns = self.t_ns;
+        self.queue.t_pub_ns = self.t_ns; // a fresh queue every period (the executor ignores stale ones)
         let act = self.exec.step(Some(&self.queue), self.t_ns, self.t_ns);
         if act.mode == actuation_mode::BRAKE {
             self.car.set_brake(act.brake_current);
