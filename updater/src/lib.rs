@@ -7,10 +7,13 @@
 //!
 //! - slot `j` of the queue holds plan control `k + j` and starts at `t(ξ) − ε + (k + j) τ`, where
 //!   `k = ⌊(γ + ε) / τ⌋`: the slot that contains `now` comes first;
-//! - `ε` (`[updater] epsilon_s`) shifts every control earlier by a fixed actuation lead. The learned model is
-//!   trained on the controls *in force at the executor's write time* against states at their *measurement
-//!   time*, so the delays between a write and its effect are already inside the model; 0 is the right default
-//!   for the learned model. A model without actuation dynamics (the kinematic bicycle) can use a lead.
+//! - `ε` (`[updater] epsilon_s`) shifts every control earlier by a fixed lead. The learned models are
+//!   trained on "the control in force at t" (the executor's last write at or before t) against the state at
+//!   t; that write happened up to one period before t. The executor at its deadline `d` sends the slot that
+//!   contains `d`, so with `ε = τ` it sends the plan control of the grid time in `(d, d + τ]`: the one that
+//!   will be "in force" there, as in training. Measured in the lockstep (figure 8 at 2 m/s, shipped FKD):
+//!   ε = 0 gives a Hausdorff distance of 0.043 m and a mean distance of 0.015 m per lap, ε = τ = 0.05 s gives
+//!   0.034 / 0.007 m. The default is τ.
 //!
 //! A plan whose remaining controls are fewer than `min_remaining` (it is too old: the optimizer is stuck or
 //! far behind), is not finite, or is older than the last one forwarded, is dropped and counted; the executor
