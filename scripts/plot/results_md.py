@@ -413,7 +413,8 @@ def main(argv):
         + (f" with the overrides {', '.join('`' + c + '`' for c in configs)}" if configs else "")
         + "; the planner lockstep (`tools/src/lockstep.rs`) with a fixed solve latency of `[lockstep] latency_s` "
         "charged to simulated time (deterministic for the seed), the updater dropping the elapsed controls, the "
-        "executor at 20 Hz, sensor noise and latency as `[sim]`. Metrics on the simulator's ground truth at 100 Hz."
+        "executor at 20 Hz, sensor noise and latency as `[sim]`. Metrics on the simulator's ground truth at 100 Hz. "
+        "Lockstep only: the harness does not drive the live process set (`scripts/fkd up --sim` + `fkd-optimizer`)."
     )
     L.append(
         "- **Controllers**: `optim-fkd` (the paper's optimizer over the learned FKD, `models/fkd.onnx`), `ikd` "

@@ -1,4 +1,4 @@
-//! The experiment harness end to end, small: `fkd-eval follow` on one path at one speed for one lap with the
+//! The experiment harness end to end, small: `fkd-eval follow` on the rounded rectangle at 2 m/s for one lap with the
 //! cheap controllers (and Optim-FKD when the shipped model is there), and `fkd-eval connect`; the outputs
 //! exist and their numbers are sane. What `scripts/experiments --quick` runs, smaller.
 
@@ -40,7 +40,7 @@ fn quick_follow_writes_every_lap_and_sane_metrics() {
         "--controllers",
         &cs,
         "--paths",
-        "paths/figure8.csv",
+        "paths/rounded_rectangle.csv",
         "--speeds",
         "2.0",
         "--laps",
@@ -60,19 +60,19 @@ fn quick_follow_writes_every_lap_and_sane_metrics() {
         let h = r["mean"]["hausdorff_m"].as_f64().unwrap();
         let md = r["mean"]["mean_distance_m"].as_f64().unwrap();
         let t = r["mean"]["lap_time_s"].as_f64().unwrap();
-        // Every controller follows the figure 8 at 2 m/s within 0.2 m; a lap of 22.96 m takes about 11.5 s.
+        // Every controller follows the rounded rectangle at 2 m/s within 0.2 m; a lap of 21.42 m takes about 10.7 s.
         assert!(h > 0.0 && h < 0.2 && md > 0.0 && md <= h, "{c}: {r}");
-        assert!((10.5..14.0).contains(&t), "{c}: lap time {t}");
+        assert!((10.0..13.0).contains(&t), "{c}: lap time {t}");
         assert!(r["solve"]["count"].as_u64().unwrap() > 100, "{c}: {r}");
         assert!(r["solve"]["p50_ms"].as_f64().unwrap() <= r["solve"]["p99_ms"].as_f64().unwrap());
-        let trace = out.join(format!("traces/follow/figure8__{c}__2.csv"));
+        let trace = out.join(format!("traces/follow/rounded_rectangle__{c}__2.csv"));
         let rows = std::fs::read_to_string(&trace).unwrap().lines().count();
         assert!(rows > 200, "{}: {rows} rows", trace.display());
     }
     let csv = std::fs::read_to_string(out.join("follow_laps.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + controllers.len());
     let md = std::fs::read_to_string(out.join("follow_summary.md")).unwrap();
-    assert!(md.contains("**figure8**") && controllers.iter().all(|c| md.contains(c)), "{md}");
+    assert!(md.contains("**rounded_rectangle**") && controllers.iter().all(|c| md.contains(c)), "{md}");
     let _ = std::fs::remove_dir_all(&out);
 }
 
