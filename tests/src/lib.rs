@@ -121,3 +121,86 @@ pub fn wait_for_path(path: &std::path::Path, timeout: Duration) -> bool {
     }
     false
 }
+
+/// The repository root.
+pub fn repo() -> PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("repo root").to_path_buf()
+}
+
+/// Runs the supervisor `scripts/fkd` with `args`.
+pub fn fkd(args: &[&str]) -> std::process::Output {
+    Command::new(repo().join("scripts/fkd")).args(args).output().expect("scripts/fkd runs (python3)")
+}
+
+/// A system under the supervisor (`fkd up --sim` with the built binaries and the override file `config`),
+/// shut down (`fkd down`) when dropped, so a failing test leaves nothing running.
+pub struct Supervised {
+    pub run_dir: PathBuf,
+    pub prefix: String,
+}
+
+impl Supervised {
+    /// Starts it; panics with the supervisor's output when `fkd up` fails.
+    pub fn up(tag: &str, config: &std::path::Path) -> Self {
+        let prefix = unique_prefix(tag);
+        let run_dir = temp_path(&format!("{tag}run"));
+        let s = Self { run_dir, prefix };
+        let bin_dir = bin("fkd-sim").parent().expect("bin dir").to_str().expect("utf-8 path").to_string();
+        let up = fkd(&[
+            "up",
+            "--sim",
+            "--run-dir",
+            s.run(),
+            "--ipc-prefix",
+            &s.prefix,
+            "--bin-dir",
+            &bin_dir,
+            "--config",
+            config.to_str().expect("utf-8 path"),
+        ]);
+        assert!(
+            up.status.success(),
+            "fkd up failed:\n{}{}",
+            String::from_utf8_lossy(&up.stdout),
+            String::from_utf8_lossy(&up.stderr)
+        );
+        s
+    }
+
+    pub fn run(&self) -> &str {
+        self.run_dir.to_str().expect("utf-8 path")
+    }
+
+    /// The pid of a supervised process (`fkd status --json`).
+    pub fn pid_of(&self, name: &str) -> i32 {
+        let out = fkd(&["status", "--json", "--run-dir", self.run()]);
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
+            panic!(
+                "status --json: {e}\n{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            )
+        });
+        let procs = v["processes"].as_array().unwrap_or_else(|| panic!("no processes in status: {v}"));
+        procs
+            .iter()
+            .find(|p| p["name"] == name)
+            .and_then(|p| p["pid"].as_i64())
+            .unwrap_or_else(|| panic!("no pid of {name}: {v}")) as i32
+    }
+
+    /// A process's log so far.
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.run_dir.join("logs").join(format!("{name}.log"))).unwrap_or_default()
+    }
+
+    pub fn down(&self) {
+        let _ = fkd(&["down", "--run-dir", self.run()]);
+    }
+}
+
+impl Drop for Supervised {
+    fn drop(&mut self) {
+        self.down();
+    }
+}

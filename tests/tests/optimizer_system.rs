@@ -3,8 +3,6 @@
 //! dropped once older than `max_queue_age_s`, then `max_staleness_s` of hold), before the supervisor's restart
 //! returns; the restarted optimizer resumes following.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
 use std::time::{Duration, Instant};
 
 use fkd_common::actuation_mode::{BRAKE, DRIVE};
@@ -12,29 +10,7 @@ use fkd_common::clock::MonotonicClock;
 use fkd_common::geometry::{distance_to_polyline, Path as GeoPath};
 use fkd_common::ipc::{self, Sub};
 use fkd_common::{Actuation, ControlPlan, GroundTruth};
-use fkd_e2e::{bin, temp_path, unique_prefix};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-fn fkd(args: &[&str]) -> std::process::Output {
-    Command::new(repo().join("scripts/fkd")).args(args).output().expect("scripts/fkd runs (python3)")
-}
-
-fn pid_of(run: &str, name: &str) -> i32 {
-    let out = fkd(&["status", "--json", "--run-dir", run]);
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("status --json");
-    let procs = v["processes"].as_array().expect("processes");
-    procs.iter().find(|p| p["name"] == name).and_then(|p| p["pid"].as_i64()).expect("pid") as i32
-}
-
-struct Down(String);
-impl Drop for Down {
-    fn drop(&mut self) {
-        let _ = fkd(&["down", "--run-dir", &self.0]);
-    }
-}
+use fkd_e2e::{repo, temp_path, Supervised};
 
 struct Watch {
     truth: Sub<GroundTruth>,
@@ -76,10 +52,6 @@ fn following(w: &Watch, pts: &[(f64, f64)], from: u64, to: u64) -> (f64, f64, us
 
 #[test]
 fn killing_the_optimizer_brakes_the_car_and_its_restart_resumes_following() {
-    let prefix = unique_prefix("opt");
-    let run_dir = temp_path("optrun");
-    let run = run_dir.to_str().unwrap().to_string();
-    let bin_dir = bin("fkd-sim").parent().unwrap().to_str().unwrap().to_string();
     let path_csv = repo().join("paths/figure8.csv");
     let cfg = temp_path("opt.toml");
     std::fs::write(
@@ -94,25 +66,8 @@ fn killing_the_optimizer_brakes_the_car_and_its_restart_resumes_following() {
         ),
     )
     .unwrap();
-    let up = fkd(&[
-        "up",
-        "--sim",
-        "--run-dir",
-        &run,
-        "--ipc-prefix",
-        &prefix,
-        "--bin-dir",
-        &bin_dir,
-        "--config",
-        cfg.to_str().unwrap(),
-    ]);
-    assert!(
-        up.status.success(),
-        "fkd up failed:\n{}{}",
-        String::from_utf8_lossy(&up.stdout),
-        String::from_utf8_lossy(&up.stderr)
-    );
-    let _down = Down(run.clone());
+    let sys = Supervised::up("opt", &cfg);
+    let prefix = sys.prefix.clone();
     let pts = GeoPath::from_csv(&path_csv, 0.05).unwrap().points();
 
     let node = ipc::node("e2e-optimizer", &prefix).unwrap();
@@ -127,14 +82,14 @@ fn killing_the_optimizer_brakes_the_car_and_its_restart_resumes_following() {
     let t_up = MonotonicClock::now();
     w.run_for(Duration::from_secs(9));
     let t_kill_plan = MonotonicClock::now();
-    let log = || std::fs::read_to_string(run_dir.join("logs/optimizer.log")).unwrap_or_default();
+    let log = || sys.log("optimizer");
     assert!(w.p.len() > 100, "plans published in 9 s: {}\n{}", w.p.len(), log());
     let (d, v, n) = following(&w, &pts, t_up + 4_000_000_000, t_kill_plan);
     eprintln!("following at 1.5 m/s: max distance {d:.3} m, mean speed {v:.2} m/s ({n} samples)");
     assert!(n > 100 && d < 0.3 && v > 1.2, "not following: max distance {d:.3} m, mean speed {v:.2} m/s\n{}", log());
 
     // kill -9 the optimizer.
-    let old = pid_of(&run, "optimizer");
+    let old = sys.pid_of("optimizer");
     // SAFETY: kill(2) of a process this test's supervisor started.
     unsafe { libc::kill(old, libc::SIGKILL) };
     let t_kill = MonotonicClock::now();
@@ -149,7 +104,7 @@ fn killing_the_optimizer_brakes_the_car_and_its_restart_resumes_following() {
     // Bound: max_queue_age_s 0.3 + max_staleness_s 0.2 + two periods (0.1).
     assert!(after <= 0.6 + 0.02, "brake {after:.3} s after the kill");
     assert!(brake.t_deadline_ns < new_plan, "braked before the restarted optimizer planned");
-    assert_ne!(pid_of(&run, "optimizer"), old, "the supervisor restarted the optimizer");
+    assert_ne!(sys.pid_of("optimizer"), old, "the supervisor restarted the optimizer");
 
     // Following resumes.
     w.run_for(Duration::from_secs(6));

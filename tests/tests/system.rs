@@ -3,7 +3,6 @@
 //! is restarted by the supervisor, the state stream resumes within 2 s and the executor braked in between;
 //! a recorder killed with SIGKILL leaves a file that exports cleanly up to the kill.
 
-use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
@@ -12,52 +11,15 @@ use fkd_common::clock::MonotonicClock;
 use fkd_common::estimate_flags::VALID;
 use fkd_common::ipc::{self, Sub};
 use fkd_common::{Actuation, StateEstimate};
-use fkd_e2e::{bin, temp_path, unique_prefix, Proc};
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-fn fkd(args: &[&str]) -> std::process::Output {
-    Command::new(repo().join("scripts/fkd")).args(args).output().expect("scripts/fkd runs (python3)")
-}
-
-fn estimator_pid(run: &str) -> i32 {
-    let out = fkd(&["status", "--json", "--run-dir", run]);
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap_or_else(|e| {
-        panic!("status --json: {e}\n{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr))
-    });
-    let procs = v["processes"].as_array().unwrap_or_else(|| panic!("no processes in status: {v}"));
-    procs.iter().find(|p| p["name"] == "estimator").and_then(|p| p["pid"].as_i64()).expect("estimator pid") as i32
-}
-
-/// Shuts the supervised system down even when the test fails.
-struct Down(String);
-impl Drop for Down {
-    fn drop(&mut self) {
-        let _ = fkd(&["down", "--run-dir", &self.0]);
-    }
-}
+use fkd_e2e::{bin, temp_path, Proc, Supervised};
 
 #[test]
 fn supervised_system_survives_a_killed_estimator_and_a_killed_recorder() {
-    let prefix = unique_prefix("sys");
-    let run_dir = temp_path("run");
-    let run = run_dir.to_str().unwrap().to_string();
-    let bin_dir = bin("fkd-sim").parent().unwrap().to_str().unwrap().to_string();
     let cfg = temp_path("sys.toml");
     std::fs::write(&cfg, "[supervisor]\nprocesses = [\"estimator\", \"executor\"]\nrestart_backoff_min_s = 1.0\n")
         .unwrap();
-    let cfg_s = cfg.to_str().unwrap();
-    let up =
-        fkd(&["up", "--sim", "--run-dir", &run, "--ipc-prefix", &prefix, "--bin-dir", &bin_dir, "--config", cfg_s]);
-    assert!(
-        up.status.success(),
-        "fkd up failed:\n{}{}",
-        String::from_utf8_lossy(&up.stdout),
-        String::from_utf8_lossy(&up.stderr)
-    );
-    let _down = Down(run.clone());
+    let sys = Supervised::up("sys", &cfg);
+    let prefix = sys.prefix.clone();
 
     let node = ipc::node("e2e-system", &prefix).unwrap();
     let states: Sub<StateEstimate> = Sub::new(&node, &prefix, &ipc::STATE).unwrap();
@@ -96,7 +58,7 @@ fn supervised_system_survives_a_killed_estimator_and_a_killed_recorder() {
     // 2. kill -9 the estimator.
     while states.recv().unwrap().is_some() {}
     while acts.recv().unwrap().is_some() {}
-    let old = estimator_pid(&run);
+    let old = sys.pid_of("estimator");
     // SAFETY: kill(2) of a process this test's supervisor started.
     unsafe { libc::kill(old, libc::SIGKILL) };
     let t_kill = MonotonicClock::now();
@@ -124,7 +86,7 @@ fn supervised_system_survives_a_killed_estimator_and_a_killed_recorder() {
     let braked = braked_at.expect("the executor braked between the kill and the resumed state stream");
     assert!(braked < resumed, "braked at {braked}, state resumed at {resumed}");
     eprintln!("executor braked {:.3} s after the kill", (braked - t_kill) as f64 * 1e-9);
-    assert_ne!(estimator_pid(&run), old, "a new estimator process");
+    assert_ne!(sys.pid_of("estimator"), old, "a new estimator process");
 
     // 3. SIGKILL the recorder halfway; its file exports cleanly up to the kill.
     std::thread::sleep(Duration::from_secs(2));
