@@ -315,7 +315,19 @@ def why(d, follow, beyond, connect):
                     else "."
                 )
             )
-        L.append(s_ + "")
+        fa, fb = a_.get("time_first_within_s"), b_.get("time_first_within_s")
+        if fa is not None and fb is not None and fa < fb and a_["time_to_goal_s"] >= b_["time_to_goal_s"]:
+            s_ += (
+                f" Optim-FKD is within the goal tolerance first ({fa:.2f} s vs {fb:.2f} s) but still moving; its "
+                f"time to goal is lost settling to rest ({a_['time_to_goal_s'] - fa:.2f} s vs {b_['time_to_goal_s'] - fb:.2f} s)."
+            )
+        if a_["solve"]["count"] and a_["solve"]["p99_ms"] > 50.0:
+            s_ += (
+                f" Its connector solves take p50 {a_['solve']['p50_ms']:.1f} ms, p99 {a_['solve']['p99_ms']:.1f} ms "
+                "here — above the 50 ms control period at the tail; the lockstep charges the fixed latency, so a "
+                "real-time run would act on older states than this one did."
+            )
+        L.append(s_)
     return "\n".join(L) + "\n" if L else ""
 
 
