@@ -44,9 +44,16 @@ pub struct Path {
     pub step: f64,
 }
 
-fn wrap(a: f64) -> f64 {
+/// Wraps an angle to (−π, π]. The one angle wrap of the workspace (headings are continuous in the state
+/// estimates; differences of them are wrapped with this).
+pub fn wrap_angle(a: f64) -> f64 {
     let two_pi = 2.0 * std::f64::consts::PI;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
+    let w = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
+    if w <= -std::f64::consts::PI {
+        w + two_pi
+    } else {
+        w
+    }
 }
 
 impl Path {
@@ -177,12 +184,12 @@ impl Path {
             heading.push((y[b] - y[a]).atan2(x[b] - x[a]));
         }
         for i in 1..m {
-            heading[i] = heading[i - 1] + wrap(heading[i] - heading[i - 1]);
+            heading[i] = heading[i - 1] + wrap_angle(heading[i] - heading[i - 1]);
         }
         let mut curvature = Vec::with_capacity(m);
         for i in 0..m as isize {
             let (a, b) = (at(i - 1), at(i + 1));
-            let dh = wrap(heading[b] - heading[a]);
+            let dh = wrap_angle(heading[b] - heading[a]);
             let dsab = if closed || (i > 0 && (i as usize) < m - 1) { 2.0 * ds } else { ds };
             curvature.push(dh / dsab);
         }
@@ -207,7 +214,7 @@ impl Path {
         let j = if self.closed { (i + 1) % m } else { (i + 1).min(m - 1) };
         let t = f - i as f64;
         let lerp = |a: f64, b: f64| a + t * (b - a);
-        let h = self.heading[i] + t * wrap(self.heading[j] - self.heading[i]);
+        let h = self.heading[i] + t * wrap_angle(self.heading[j] - self.heading[i]);
         (lerp(self.x[i], self.x[j]), lerp(self.y[i], self.y[j]), h, lerp(self.curvature[i], self.curvature[j]))
     }
 
@@ -260,7 +267,7 @@ impl Localizer {
                 continue;
             }
             let (px, py, h, _) = path.at(s);
-            if first && wrap(h - theta).abs() > std::f64::consts::FRAC_PI_2 {
+            if first && wrap_angle(h - theta).abs() > std::f64::consts::FRAC_PI_2 {
                 continue;
             }
             let d2 = (px - x).powi(2) + (py - y).powi(2);
@@ -412,7 +419,7 @@ mod tests {
             assert!((k - 0.5).abs() < 0.01, "curvature {k}");
         }
         let (x, y, h, _) = p.at(p.length / 4.0);
-        assert!(x.abs() < 0.01 && (y - 2.0).abs() < 0.01 && (wrap(h - std::f64::consts::PI)).abs() < 0.02);
+        assert!(x.abs() < 0.01 && (y - 2.0).abs() < 0.01 && (wrap_angle(h - std::f64::consts::PI)).abs() < 0.02);
     }
 
     #[test]

@@ -14,6 +14,7 @@
 
 use fkd_common::clock::s_to_ns;
 use fkd_common::estimate_flags::{STALE, VALID};
+use fkd_common::geometry::wrap_angle;
 use fkd_common::{SensorSample, State, StateEstimate};
 use serde::Deserialize;
 
@@ -92,16 +93,6 @@ struct Last {
     state: State,
 }
 
-fn wrap(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    let w = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
-    if w <= -std::f64::consts::PI {
-        w + two_pi
-    } else {
-        w
-    }
-}
-
 impl EstimatorCore {
     pub fn new(cfg: &EstimatorConfig) -> Self {
         Self {
@@ -144,7 +135,7 @@ impl EstimatorCore {
         }
         // Continuous heading: add the wrapped change since the last sample.
         let theta = match self.last {
-            Some(l) => l.state.theta + wrap(s.state.theta - l.raw_theta),
+            Some(l) => l.state.theta + wrap_angle(s.state.theta - l.raw_theta),
             None => s.state.theta,
         };
         let state = State { theta, ..s.state };
@@ -225,7 +216,7 @@ mod tests {
         // Turning left through +pi: the sensor wraps to -pi, the estimate keeps counting.
         for i in 0..40u64 {
             let true_theta = 2.9 + 0.02 * i as f64;
-            let e = c.on_sample(&sample(i, 5 * i + 5, wrap(true_theta)), (5 * i + 40) * MS).unwrap();
+            let e = c.on_sample(&sample(i, 5 * i + 5, wrap_angle(true_theta)), (5 * i + 40) * MS).unwrap();
             thetas.push(e.state.theta);
             assert!((e.state.theta - true_theta).abs() < 1e-9, "{} vs {true_theta}", e.state.theta);
         }

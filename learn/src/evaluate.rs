@@ -10,7 +10,8 @@ use serde::Serialize;
 
 use crate::dataset::{Dataset, HORIZON};
 use crate::model::{ForwardModel, ModelError, HISTORY};
-use crate::train::{horizon_errors, speed_band, wrap, HorizonError, BANDS, EVAL_HORIZONS_S};
+use crate::train::{horizon_errors, speed_band, HorizonError, BANDS, EVAL_HORIZONS_S};
+use fkd_common::geometry::wrap_angle;
 
 /// The errors of one model in one band.
 #[derive(Debug, Clone, Serialize)]
@@ -77,7 +78,7 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
                     let (p, q) = (&out[k * HORIZON + i], &truth[k * HORIZON + i]);
                     for g in [0, b] {
                         errors[m][g].0[h].push((p.x - q.x).hypot(p.y - q.y));
-                        errors[m][g].1[h].push(wrap(p.theta - q.theta).abs());
+                        errors[m][g].1[h].push(wrap_angle(p.theta - q.theta).abs());
                     }
                 }
             }

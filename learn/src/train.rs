@@ -32,6 +32,7 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{AdamW, Linear, Optimizer, ParamsAdamW};
+use fkd_common::geometry::wrap_angle;
 use fkd_common::{Control, State};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
@@ -794,10 +795,6 @@ fn ikd_rmse(mlp: &Mlp, val: &ValSet, dev: &Device) -> Result<(f64, f64)> {
 /// Horizons of the validation errors [s].
 pub const EVAL_HORIZONS_S: [f64; 4] = [0.5, 1.0, 2.0, 3.0];
 
-pub(crate) fn wrap(a: f64) -> f64 {
-    a.sin().atan2(a.cos())
-}
-
 pub(crate) fn percentile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
         return f64::NAN;
@@ -837,7 +834,7 @@ fn errors(pred: &[f32], truth: &[f32], tau_s: f64) -> WindowErrors {
         let i = ((t / tau_s).round() as usize).clamp(1, HORIZON) - 1;
         let (p, q) = (&pred[i * STATE_DIM..], &truth[i * STATE_DIM..]);
         pos[h] = ((p[0] - q[0]) as f64).hypot((p[1] - q[1]) as f64);
-        head[h] = wrap((p[2] - q[2]) as f64).abs();
+        head[h] = wrap_angle((p[2] - q[2]) as f64).abs();
     }
     (pos, head)
 }

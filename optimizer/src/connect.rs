@@ -52,16 +52,7 @@ impl Goal {
     }
 }
 
-/// Wraps an angle to (−π, π].
-pub fn wrap_angle(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    let w = (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI;
-    if w <= -std::f64::consts::PI {
-        w + two_pi
-    } else {
-        w
-    }
-}
+pub use fkd_common::geometry::wrap_angle;
 
 /// The weights of the objective (a copy of the numbers of [`ConnectConfig`]).
 #[derive(Debug, Clone, Copy)]

@@ -21,6 +21,7 @@
 //! `k = round((t_origin − t_prev) / τ)`, padded with its last control. **Cold start** (first plan, after
 //! [`Planner::reset`], or `k ≥ n`): the reference speed and `ω = v κ(s)` of the path's curvature.
 
+use fkd_common::geometry::wrap_angle;
 use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
@@ -56,18 +57,13 @@ pub fn path_speed_at(path: &Path, s: f64) -> Option<f64> {
     Some(v[i] + t * (v[j] - v[i]))
 }
 
-fn wrap(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
-}
-
 /// The reference x*₁…x*ₙ from progress `progress` (the car's, heading `theta_car`) at `speed` (or the
 /// path's speed column), one point per τ. On an open path the reference stops at the end (speed 0).
 pub fn build_reference(path: &Path, progress: f64, theta_car: f64, speed: f64, tau: f64, out: &mut [RefPoint]) {
     let end = path.s[path.len() - 1];
     let mut s = progress;
     let (_, _, mut h_prev, _) = path.at(s);
-    let mut theta = theta_car + wrap(h_prev - theta_car);
+    let mut theta = theta_car + wrap_angle(h_prev - theta_car);
     for r in out.iter_mut() {
         let mut v = path_speed_at(path, s).unwrap_or(speed);
         if !path.closed && s >= end {
@@ -78,7 +74,7 @@ pub fn build_reference(path: &Path, progress: f64, theta_car: f64, speed: f64, t
             s = s.min(end);
         }
         let (x, y, h, kappa) = path.at(s);
-        theta += wrap(h - h_prev);
+        theta += wrap_angle(h - h_prev);
         h_prev = h;
         *r = RefPoint { x, y, theta, v, progress: s, kappa };
     }

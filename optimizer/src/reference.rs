@@ -2,13 +2,9 @@
 //! where the car was localized. Shared by every path-following planner (the IKD baseline, the optimizer), so
 //! they all chase the same targets.
 
+use fkd_common::geometry::wrap_angle;
 use fkd_common::geometry::{Located, Path};
 use fkd_common::State;
-
-fn wrap(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
-}
 
 /// The path's speed at arc length `s` (linearly interpolated; laps wrap on a closed path), when the path has a
 /// speed column.
@@ -55,8 +51,8 @@ pub fn reference_states(path: &Path, located: &Located, theta_near: f64, v: f64,
         }
         let (x, y, h, kappa) = path.at(s);
         let theta = match prev_h {
-            None => theta_near + wrap(h - theta_near),
-            Some((ph, pt)) => pt + wrap(h - ph),
+            None => theta_near + wrap_angle(h - theta_near),
+            Some((ph, pt)) => pt + wrap_angle(h - ph),
         };
         prev_h = Some((h, theta));
         *slot = State { x, y, theta, vx: speed, vy: 0.0, omega: speed * kappa };

@@ -20,6 +20,7 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 use fkd_common::config::ConfigFile;
+use fkd_common::geometry::wrap_angle;
 use fkd_common::geometry::Path;
 use serde::Serialize;
 
@@ -375,11 +376,6 @@ pub struct ConnectRun {
     pub trace: Vec<[f64; 4]>,
 }
 
-fn wrap(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
-}
-
 /// One connectivity run of `controller` (never an `Err`: failures are in the run).
 pub fn connect_one(cfg: &ConfigFile, spec: &ConnectSpec, controller: &Controller) -> ConnectRun {
     let method = if is_optimizer(controller) { "connector (eq. 9)" } else { "racing line" };
@@ -483,7 +479,7 @@ fn connect_run(
         run.final_x = st.x;
         run.final_y = st.y;
         run.final_position_error_m = (st.x - gx).hypot(st.y - gy);
-        run.final_heading_error_rad = wrap(st.theta - gth).abs();
+        run.final_heading_error_rad = wrap_angle(st.theta - gth).abs();
         run.final_speed_mps = st.vx.hypot(st.vy);
     }
     let (last_error, times) = planner_outcome(&sys);

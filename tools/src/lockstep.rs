@@ -606,7 +606,7 @@ impl Lockstep {
 /// Sets `[sim] initial_x, initial_y, initial_theta` to the start of `path` (its first point, along its tangent).
 pub fn start_on_path(cfg: &mut ConfigFile, path: &Path) -> Result<(), LockstepError> {
     let (x, y, h, _) = path.at(0.0);
-    let h = (h + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI;
+    let h = fkd_common::geometry::wrap_angle(h);
     for (k, v) in [("sim.initial_x", x), ("sim.initial_y", y), ("sim.initial_theta", h)] {
         cfg.set(k, toml::Value::Float(v), "the path's start")?;
     }

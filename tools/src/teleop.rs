@@ -3,6 +3,7 @@
 //! queue through the executor's normal path.
 
 use fkd_common::config::Calibration;
+use fkd_common::geometry::wrap_angle;
 use fkd_common::{Control, ControlQueue, State, MAX_STEPS};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -53,11 +54,6 @@ pub struct GamepadConfig {
     pub deadman_button: u8,
     pub v_max_mps: f64,
     pub allow_reverse: bool,
-}
-
-fn wrap(a: f64) -> f64 {
-    let two_pi = 2.0 * std::f64::consts::PI;
-    (a + std::f64::consts::PI).rem_euclid(two_pi) - std::f64::consts::PI
 }
 
 /// A smooth random driving policy inside a rectangular arena: piecewise targets for speed and curvature,
@@ -133,7 +129,7 @@ impl RandomPolicy {
             (x - c.arena_center_x).abs() < c.arena_half_x - m && (y - c.arena_center_y).abs() < c.arena_half_y - m
         };
         let to_centre = (c.arena_center_y - s.y).atan2(c.arena_center_x - s.x);
-        let heading_err = wrap(to_centre - s.theta);
+        let heading_err = wrap_angle(to_centre - s.theta);
         if !self.returning && !inside(ax, ay, c.margin_m) {
             self.returning = true;
             self.returns += 1;

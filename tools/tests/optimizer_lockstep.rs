@@ -59,7 +59,7 @@ fn u_turn(controller: Controller) -> (f64, f64, f64, f64, f64) {
     let mut trace = Trace::default();
     let err = |g: &fkd_common::GroundTruth| {
         let d = (g.state.x - goal.0).hypot(g.state.y - goal.1);
-        let h = (g.state.theta - goal.2).sin().atan2((g.state.theta - goal.2).cos()).abs();
+        let h = fkd_common::geometry::wrap_angle(g.state.theta - goal.2).abs();
         (d, h, g.state.vx.hypot(g.state.vy))
     };
     // Up to 12 s; done once the car has stood at the goal for 1 s.
