@@ -1,6 +1,9 @@
 //! The same case live (the processes under the supervisor, real time, real IPC) and in lockstep (the same cores
 //! in simulated time in one process): optim-fkd on the figure 8 at 2 m/s for one lap. The two driven laps agree:
 //! their lap metrics, and the traces themselves (Hausdorff distance between the live and the lockstep lap).
+//! Measured here with `[updater] epsilon_s` = 0.075: lockstep lap 0.034 m from the path, live laps 0.035–0.038 m,
+//! 0.010–0.011 m between the two (four runs). With the earlier 0.05 the live laps were 0.034–0.051 m off and up
+//! to 0.051 m from the lockstep lap: the lead then sat near zero at the live solve latency (updater/src/lib.rs).
 
 use std::path::Path;
 use std::time::{Duration, Instant};
@@ -31,8 +34,6 @@ fn lap0(trace: &[Pose], path: &fkd_common::geometry::Path) -> (Vec<(f64, f64)>, 
 }
 
 #[test]
-#[ignore = "at its bound: measured 0.035-0.051 m between the live and the lockstep lap on this machine, so the \
-            issue's 0.05 m is not met reliably and would make CI flaky; run with `-- --ignored`"]
 fn live_and_lockstep_runs_of_the_same_case_agree() {
     let path_csv = repo().join("paths/figure8.csv");
     let model = repo().join("models/fkd.onnx");

@@ -7,13 +7,29 @@
 //!
 //! - slot `j` of the queue holds plan control `k + j` and starts at `t(ξ) − ε + (k + j) τ`, where
 //!   `k = ⌊(γ + ε) / τ⌋`: the slot that contains `now` comes first;
-//! - `ε` (`[updater] epsilon_s`) shifts every control earlier by a fixed lead. The learned models are
-//!   trained on "the control in force at t" (the executor's last write at or before t) against the state at
-//!   t; that write happened up to one period before t. The executor at its deadline `d` sends the slot that
-//!   contains `d`, so with `ε = τ` it sends the plan control of the grid time in `(d, d + τ]`: the one that
-//!   will be "in force" there, as in training. Measured in the lockstep (figure 8 at 2 m/s, shipped FKD):
-//!   ε = 0 gives a Hausdorff distance of 0.043 m and a mean distance of 0.015 m per lap, ε = τ = 0.05 s gives
-//!   0.034 / 0.007 m. The default is τ.
+//! - `ε` (`[updater] epsilon_s`) shifts every control earlier by a fixed lead. The executor at its deadline `d`
+//!   sends the slot that contains `d`, so it writes plan control `i` (planned for `T_i = t(ξ) + i τ`) at a `d`
+//!   with `T_i − d` in `(ε − τ, ε]`. Which lead is best depends on how the model's rollout relates to the car's
+//!   actuators (the simulated servo lags 0.04 s behind its rate-limited command, `[sim.servo]`; the VESC speed
+//!   loop takes its own time, `[sim.esc]`). Measured in the lockstep, figure 8 at 2 m/s, Hausdorff / mean
+//!   distance of the first lap (`fkd-eval follow --controllers NAME --paths paths/figure8.csv --speeds 2 --laps 2
+//!   --config FILE` with `[updater] epsilon_s` and `[lockstep] latency_s` set in FILE; `--seed 1`, the
+//!   bicycle and oracle rows `--seed 3`; runs with measured latency are not reproducible):
+//!
+//!   | controller | ε = 0.025 | ε = 0.05 | ε = 0.075 |
+//!   |---|---|---|---|
+//!   | optim-fkd, solve latency 4 ms (what the live optimizer takes) | 0.046 / 0.014 | 0.046 / 0.014 | 0.037 / 0.008 |
+//!   | optim-fkd, latency 20 ms (the lockstep default) | 0.043 / 0.015 | 0.034 / 0.007 | 0.034 / 0.007 |
+//!   | optim-fkd, measured latency | — | 0.047 / 0.014 | 0.034 / 0.008 |
+//!   | optim-bicycle, 20 ms | 0.058 / 0.019 | 0.044 / 0.023 | 0.044 / 0.023 |
+//!   | optim-oracle, 20 ms | 0.012 / 0.002 | 0.022 / 0.005 | 0.022 / 0.005 |
+//!
+//!   The shipped FKD (and the bicycle, which ignores the lag) want the control written about one period
+//!   ahead of `T_i`: ε = 1.5 τ = 0.075 s centres `T_i − d` on τ, and is best at every latency. (With ε = τ the
+//!   window is `(0, τ]`, which at the live solve latency of ~4 ms mostly falls near 0; that is what kept the live
+//!   run 0.04–0.05 m off the path while the lockstep, charged 20 ms, drove 0.034 m.) The oracle rolls out the
+//!   simulator itself, lag included, and is best with no lead (ε ≤ τ / 2). The default is 0.075 s: what the
+//!   shipped model needs; set it per run for another model (`fkd-eval --config`).
 //!
 //! A plan whose remaining controls are fewer than `min_remaining` (it is too old: the optimizer is stuck or
 //! far behind), is not finite, or is older than the last one forwarded, is dropped and counted; the executor
