@@ -424,7 +424,9 @@ def main(argv):
         "- **Vehicle / settings**: the built-in configuration (`config/default.toml`)"
         + (f" with the overrides {', '.join('`' + c + '`' for c in configs)}" if configs else "")
         + "; the planner lockstep (`tools/src/lockstep.rs`) with a fixed solve latency of `[lockstep] latency_s` "
-        "charged to simulated time (deterministic for the seed), the updater dropping the elapsed controls, the "
+        "charged to simulated time (deterministic for the seed), the updater dropping the elapsed controls and "
+        "leading each control by `[updater] epsilon_s` (0.075 s, what the shipped FKD needs, for every controller; "
+        "the oracle's connectivity run has 0.025 s, its own best: the sweep in `updater/src/lib.rs`), the "
         "executor at 20 Hz, sensor noise and latency as `[sim]`. Metrics on the simulator's ground truth at 100 Hz. "
         "Lockstep only: the harness does not drive the live process set (`scripts/fkd up --sim` + `fkd-optimizer`)."
     )
