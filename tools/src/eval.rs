@@ -27,7 +27,7 @@ use serde::Serialize;
 use crate::closed_loop::{
     build_planner, build_reach_planner, is_optimizer, load_path, planner_outcome, run_laps, Controller, LapRun,
 };
-use crate::lockstep::{Lockstep, LockstepError, Trace};
+use crate::lockstep::{Lockstep, LockstepError, LockstepStats, Trace};
 use crate::metrics::{quantile, LapMetrics};
 
 /// Wall-clock solve times of a run.
@@ -50,6 +50,50 @@ impl SolveStats {
         let p50_ms = quantile(&mut v, 0.5);
         let p99_ms = quantile(&mut v, 0.99);
         Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms }
+    }
+}
+
+/// What every run (follow or connect) reports about the planner and the simulation, and its trace.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct RunOutcome {
+    pub solve: SolveStats,
+    pub plan_errors: u64,
+    pub sim_seconds: f64,
+    pub wall_seconds: f64,
+    /// Why the run could not start, or else the planner's last error.
+    pub error: Option<String>,
+    /// Where the trace was written (set by [`RunOutcome::write_trace`]).
+    pub trace_file: Option<String>,
+    /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
+    #[serde(skip)]
+    pub trace: Vec<[f64; 4]>,
+}
+
+impl RunOutcome {
+    /// The outcome of a finished lockstep run: its solve times, counters, the planner's last error (unless an
+    /// error is already recorded) and its ground truth decimated to `trace_hz`.
+    pub fn record(
+        &mut self,
+        solve_times_s: &[f64],
+        stats: &LockstepStats,
+        last_error: Option<String>,
+        trace: &Trace,
+        trace_hz: f64,
+    ) {
+        self.solve = SolveStats::of(solve_times_s);
+        self.plan_errors = stats.planner.plan_errors;
+        self.sim_seconds = stats.sim_seconds;
+        if self.error.is_none() {
+            self.error = last_error;
+        }
+        self.trace = decimate(trace, trace_hz);
+    }
+
+    /// Writes the trace as CSV to `file` and records its path relative to `out`.
+    pub fn write_trace(&mut self, file: &FsPath, out: &FsPath) -> std::io::Result<()> {
+        std::fs::write(file, trace_csv(&self.trace))?;
+        self.trace_file = Some(file.strip_prefix(out).unwrap_or(file).display().to_string());
+        Ok(())
     }
 }
 
@@ -81,17 +125,8 @@ pub struct FollowRun {
     pub mean: Option<LapMeans>,
     /// The worst lap's Hausdorff distance; only for `ok` runs.
     pub worst_hausdorff_m: Option<f64>,
-    pub solve: SolveStats,
-    pub plan_errors: u64,
-    pub sim_seconds: f64,
-    pub wall_seconds: f64,
-    /// The planner's last error, or why the run could not start.
-    pub error: Option<String>,
-    /// Where the trace was written (set by the caller that writes it).
-    pub trace_file: Option<String>,
-    /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
-    #[serde(skip)]
-    pub trace: Vec<[f64; 4]>,
+    #[serde(flatten)]
+    pub outcome: RunOutcome,
 }
 
 /// What a path-following experiment runs.
@@ -175,22 +210,16 @@ pub fn follow_one(
         laps: Vec::new(),
         mean: None,
         worst_hausdorff_m: None,
-        solve: SolveStats::default(),
-        plan_errors: 0,
-        sim_seconds: 0.0,
-        wall_seconds: 0.0,
-        error: None,
-        trace_file: None,
-        trace: Vec::new(),
+        outcome: RunOutcome::default(),
     };
     let wall = Instant::now();
     let r: Result<LapRun, LockstepError> = build_planner(cfg, controller, path, speed)
         .and_then(|p| run_laps(cfg, p, path, laps, max_time_s(path, laps, speed)));
-    run.wall_seconds = wall.elapsed().as_secs_f64();
+    run.outcome.wall_seconds = wall.elapsed().as_secs_f64();
     let lr = match r {
         Ok(lr) => lr,
         Err(e) => {
-            run.error = Some(e.to_string());
+            run.outcome.error = Some(e.to_string());
             return run;
         }
     };
@@ -198,11 +227,7 @@ pub fn follow_one(
     run.laps_completed = m.laps.len().min(laps);
     run.laps = m.laps.iter().take(laps).copied().collect();
     run.max_distance_m = m.max_distance_m;
-    run.solve = SolveStats::of(&lr.solve_times_s);
-    run.plan_errors = lr.stats.planner.plan_errors;
-    run.sim_seconds = lr.stats.sim_seconds;
-    run.error = lr.last_error.clone();
-    run.trace = decimate(&lr.trace, trace_hz);
+    run.outcome.record(&lr.solve_times_s, &lr.stats, lr.last_error.clone(), &lr.trace, trace_hz);
     run.status = if m.failed || lr.aborted {
         "failed"
     } else if lr.stats.planner.published == 0 {
@@ -268,7 +293,7 @@ solve_p50_ms,solve_p99_ms\n",
     );
     for r in runs {
         let head = format!("{},{},{},{}", r.controller, r.path, r.speed_mps, r.status);
-        let tail = format!("{},{}", f3(r.solve.p50_ms), f3(r.solve.p99_ms));
+        let tail = format!("{},{}", f3(r.outcome.solve.p50_ms), f3(r.outcome.solve.p99_ms));
         if r.laps.is_empty() {
             s.push_str(&format!("{head},,,,,,,{tail}\n"));
         }
@@ -294,8 +319,8 @@ pub fn follow_markdown(runs: &[FollowRun]) -> String {
 |---|---|---|---|---|---|---|---|---|---|\n"
         ));
         for r in runs.iter().filter(|r| r.path == p) {
-            let solve = if r.solve.count > 0 {
-                format!("{:.2} / {:.2}", r.solve.p50_ms, r.solve.p99_ms)
+            let solve = if r.outcome.solve.count > 0 {
+                format!("{:.2} / {:.2}", r.outcome.solve.p50_ms, r.outcome.solve.p99_ms)
             } else {
                 String::new()
             };
@@ -366,14 +391,8 @@ pub struct ConnectRun {
     pub final_heading_error_rad: f64,
     pub final_speed_mps: f64,
     pub path_length_m: f64,
-    pub solve: SolveStats,
-    pub plan_errors: u64,
-    pub sim_seconds: f64,
-    pub wall_seconds: f64,
-    pub error: Option<String>,
-    pub trace_file: Option<String>,
-    #[serde(skip)]
-    pub trace: Vec<[f64; 4]>,
+    #[serde(flatten)]
+    pub outcome: RunOutcome,
 }
 
 /// One connectivity run of `controller` (never an `Err`: failures are in the run).
@@ -392,19 +411,13 @@ pub fn connect_one(cfg: &ConfigFile, spec: &ConnectSpec, controller: &Controller
         final_heading_error_rad: f64::NAN,
         final_speed_mps: f64::NAN,
         path_length_m: 0.0,
-        solve: SolveStats::default(),
-        plan_errors: 0,
-        sim_seconds: 0.0,
-        wall_seconds: 0.0,
-        error: None,
-        trace_file: None,
-        trace: Vec::new(),
+        outcome: RunOutcome::default(),
     };
     let wall = Instant::now();
     let r = connect_run(cfg, spec, controller, &mut run);
-    run.wall_seconds = wall.elapsed().as_secs_f64();
+    run.outcome.wall_seconds = wall.elapsed().as_secs_f64();
     if let Err(e) = r {
-        run.error = Some(e.to_string());
+        run.outcome.error = Some(e.to_string());
     }
     run
 }
@@ -483,14 +496,7 @@ fn connect_run(
         run.final_speed_mps = st.vx.hypot(st.vy);
     }
     let (last_error, times) = planner_outcome(&sys);
-    run.solve = SolveStats::of(&times);
-    let stats = sys.stats();
-    run.plan_errors = stats.planner.plan_errors;
-    run.sim_seconds = stats.sim_seconds;
-    if run.error.is_none() {
-        run.error = last_error;
-    }
-    run.trace = decimate(&trace, 50.0);
+    run.outcome.record(&times, &sys.stats(), last_error, &trace, 50.0);
     Ok(())
 }
 
@@ -528,8 +534,8 @@ final_position_error_m,final_heading_error_rad,final_speed_mps,path_length_m,sol
             r.final_heading_error_rad,
             r.final_speed_mps,
             r.path_length_m,
-            f3(r.solve.p50_ms),
-            f3(r.solve.p99_ms)
+            f3(r.outcome.solve.p50_ms),
+            f3(r.outcome.solve.p99_ms)
         ));
     }
     s
@@ -555,9 +561,12 @@ the goal and slower than {} m/s; final errors {} s after reaching (or at the {} 
         spec.goal_tol_m
     );
     for r in runs {
-        let solve =
-            if r.solve.count > 0 { format!("{:.2} / {:.2}", r.solve.p50_ms, r.solve.p99_ms) } else { String::new() };
-        let reached = match (&r.error, r.reached) {
+        let solve = if r.outcome.solve.count > 0 {
+            format!("{:.2} / {:.2}", r.outcome.solve.p50_ms, r.outcome.solve.p99_ms)
+        } else {
+            String::new()
+        };
+        let reached = match (&r.outcome.error, r.reached) {
             (_, true) => "yes".to_string(),
             (Some(e), false) => format!("**no** ({e})"),
             (None, false) => "**no**".to_string(),

@@ -11,8 +11,7 @@ use fkd_common::cli::{exit_on_error, SystemArgs};
 use fkd_common::config::ConfigFile;
 use fkd_tools::closed_loop::Controller;
 use fkd_tools::eval::{
-    connect_all, connect_csv, connect_markdown, follow_all, follow_laps_csv, follow_markdown, trace_csv, ConnectSpec,
-    FollowSpec,
+    connect_all, connect_csv, connect_markdown, follow_all, follow_laps_csv, follow_markdown, ConnectSpec, FollowSpec,
 };
 
 #[derive(Parser, Debug)]
@@ -222,10 +221,10 @@ fn follow(a: FollowArgs) -> Res<()> {
             r.status,
             r.laps_completed,
             r.laps_requested,
-            r.solve.p50_ms,
-            r.sim_seconds,
-            r.wall_seconds,
-            r.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
+            r.outcome.solve.p50_ms,
+            r.outcome.sim_seconds,
+            r.outcome.wall_seconds,
+            r.outcome.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
         );
     })?;
     let wall_s = wall.elapsed().as_secs_f64();
@@ -234,8 +233,7 @@ fn follow(a: FollowArgs) -> Res<()> {
     std::fs::create_dir_all(&tdir)?;
     for r in &mut runs {
         let f = tdir.join(format!("{}__{}__{}.csv", r.path, r.controller, r.speed_mps));
-        write(&f, &trace_csv(&r.trace))?;
-        r.trace_file = Some(f.strip_prefix(out).unwrap_or(&f).display().to_string());
+        r.outcome.write_trace(&f, out).map_err(|e| format!("{}: {e}", f.display()))?;
     }
     let json = serde_json::json!({
         "experiment": "follow",
@@ -281,7 +279,7 @@ fn connect(a: ConnectArgs) -> Res<()> {
             r.peak_speed_mps,
             r.final_position_error_m,
             r.final_heading_error_rad,
-            r.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
+            r.outcome.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
         );
     });
     let wall_s = wall.elapsed().as_secs_f64();
@@ -290,8 +288,7 @@ fn connect(a: ConnectArgs) -> Res<()> {
     std::fs::create_dir_all(&tdir)?;
     for r in &mut runs {
         let f = tdir.join(format!("{}.csv", r.controller));
-        write(&f, &trace_csv(&r.trace))?;
-        r.trace_file = Some(f.strip_prefix(out).unwrap_or(&f).display().to_string());
+        r.outcome.write_trace(&f, out).map_err(|e| format!("{}: {e}", f.display()))?;
     }
     let json = serde_json::json!({
         "experiment": "connect",
