@@ -186,7 +186,8 @@ impl Engine {
             states: vec![State::default(); cand * MAX_STEPS],
             res: vec![0.0; cand * rows],
             scratch: vec![0.0; 2 * MAX_STEPS],
-            pq: vec![0.0; 2 * MAX_STEPS],
+            // Per-step parameters of every Jacobian candidate (expanded once, used for controls and residuals).
+            pq: vec![0.0; cand * 2 * MAX_STEPS],
             last_params: vec![0.0; 2 * MAX_STEPS],
             last_res: vec![0.0; rows],
             have_last: false,
@@ -280,19 +281,14 @@ impl Engine {
             if b > 0 {
                 pp[b - 1] += h;
             }
-            hz.expand(pp, &mut self.pq);
-            map.controls(&self.pq[..2 * n], &mut self.controls[b * n..(b + 1) * n]);
+            let pq = &mut self.pq[b * 2 * n..(b + 1) * 2 * n];
+            hz.expand(pp, pq);
+            map.controls(pq, &mut self.controls[b * n..(b + 1) * n]);
         }
         self.model.rollout(&self.history, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
         for b in 0..batch {
-            let pp = &mut self.scratch[..m];
-            pp.copy_from_slice(params);
-            if b > 0 {
-                pp[b - 1] += h;
-            }
-            hz.expand(pp, &mut self.pq);
             obj.residuals(
-                &self.pq[..2 * n],
+                &self.pq[b * 2 * n..(b + 1) * 2 * n],
                 &self.controls[b * n..(b + 1) * n],
                 &self.states[b * n..(b + 1) * n],
                 &mut self.res[b * rows..(b + 1) * rows],
