@@ -39,10 +39,38 @@ pub fn shutdown_flag() -> std::io::Result<Arc<AtomicBool>> {
     Ok(stop)
 }
 
+/// A pose on the command line: `X,Y,THETA` (metres, metres, radians), three finite numbers. The error names
+/// the text and what was expected (the caller or clap adds the flag).
+pub fn parse_pose(s: &str) -> Result<(f64, f64, f64), String> {
+    let v: Vec<f64> = s
+        .split(',')
+        .map(|p| p.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("`{s}`: expected X,Y,THETA (three numbers, metres and radians): {e}"))?;
+    match v[..] {
+        [x, y, t] if v.iter().all(|a| a.is_finite()) => Ok((x, y, t)),
+        _ => Err(format!("`{s}`: expected X,Y,THETA (three finite numbers), got {} value(s)", v.len())),
+    }
+}
+
 /// The end of every binary's `main`: an error is printed as `PROGRAM: error: ...` and the process exits 1.
 pub fn exit_on_error(program: &str, result: Result<(), Box<dyn std::error::Error>>) {
     if let Err(e) = result {
         eprintln!("{program}: error: {e}");
         std::process::exit(1);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_pose;
+
+    #[test]
+    fn poses_parse_and_bad_ones_name_the_text() {
+        assert_eq!(parse_pose("-5, 0,4.5").unwrap(), (-5.0, 0.0, 4.5));
+        let e = parse_pose("1,2").unwrap_err();
+        assert!(e.contains("`1,2`") && e.contains("X,Y,THETA") && e.contains("got 2"), "{e}");
+        assert!(parse_pose("1,x,2").unwrap_err().contains("three numbers"));
+        assert!(parse_pose("1,inf,2").unwrap_err().contains("finite"));
     }
 }

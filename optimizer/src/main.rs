@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 
 use clap::Parser;
-use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
+use fkd_common::cli::{exit_on_error, parse_pose, shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{ControlPlan, State, StateEstimate};
@@ -57,18 +57,6 @@ fn main() {
     exit_on_error("fkd-optimizer", run(Args::parse()));
 }
 
-fn parse_goal(s: &str) -> Result<[f64; 3], String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|p| p.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| format!("--goal {s}: expected X,Y,THETA (three numbers, metres and radians): {e}"))?;
-    match v[..] {
-        [x, y, t] if v.iter().all(|a| a.is_finite()) => Ok([x, y, t]),
-        _ => Err(format!("--goal {s}: expected X,Y,THETA (three finite numbers), got {} value(s)", v.len())),
-    }
-}
-
 fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let (cfg, prefix) = a.sys.load()?;
     let t: TaskConfig = cfg.section("task")?;
@@ -77,16 +65,16 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let ikd_model = resolve_file(a.ikd_model.as_deref().unwrap_or(&t.ikd_model));
     let controller = Controller::parse(&name, &fkd_model, &ikd_model)?;
     let goal = match (&a.goal, &a.path) {
-        (Some(g), _) => Some(parse_goal(g)?),
+        (Some(g), _) => Some(parse_pose(g).map_err(|e| format!("--goal {e}"))?),
         (None, Some(_)) => None,
         (None, None) => match t.kind.as_str() {
-            "reach" => Some(t.goal),
+            "reach" => Some((t.goal[0], t.goal[1], t.goal[2])),
             "follow" => None,
             other => return Err(format!("[task] kind = \"{other}\": expected \"follow\" or \"reach\"").into()),
         },
     };
     let task = match goal {
-        Some([x, y, theta]) => Task::Reach { x, y, theta },
+        Some((x, y, theta)) => Task::Reach { x, y, theta },
         None => {
             let file: PathBuf = resolve_file(a.path.as_deref().unwrap_or(&t.path));
             Task::Follow { path: load_path(&file)?, speed_mps: a.speed.unwrap_or(t.speed_mps) }

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use clap::{Args, Parser, Subcommand};
-use fkd_common::cli::{exit_on_error, SystemArgs};
+use fkd_common::cli::{exit_on_error, parse_pose, SystemArgs};
 use fkd_common::config::ConfigFile;
 use fkd_tools::closed_loop::Controller;
 use fkd_tools::eval::{
@@ -94,18 +94,6 @@ fn parse_laps_for(s: &str) -> Result<(String, usize), String> {
         return Err(format!("`{s}`: expected at least 1 lap"));
     }
     Ok((n.trim().to_string(), l))
-}
-
-fn parse_pose(s: &str) -> Result<(f64, f64, f64), String> {
-    let v: Vec<f64> = s
-        .split(',')
-        .map(|t| t.trim().parse::<f64>())
-        .collect::<Result<_, _>>()
-        .map_err(|e| format!("`{s}`: expected X,Y,THETA (numbers): {e}"))?;
-    match v[..] {
-        [x, y, t] if v.iter().all(|a| a.is_finite()) => Ok((x, y, t)),
-        _ => Err(format!("`{s}`: expected X,Y,THETA (three finite numbers)")),
-    }
 }
 
 #[derive(Args, Debug)]
