@@ -66,15 +66,7 @@ fn bicycle_connector_makes_the_u_turn_replanning_at_5_hz() {
 /// The learned FKD: `models/fkd.onnx` of the repository (or `$FKD_TEST_MODEL`); skipped without one.
 #[test]
 fn fkd_connector_makes_the_u_turn() {
-    let file = std::env::var_os("FKD_TEST_MODEL")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| repo_file("models/fkd.onnx"));
-    if !file.is_file() {
-        eprintln!("skipped: no trained model at {} (set FKD_TEST_MODEL to use another)", file.display());
-        return;
-    }
-    match fkd_learn::onnx_model::OnnxFkd::load(&file) {
-        Ok(m) => u_turn_with(Box::new(m), &OptimizerConfig::defaults(), 4),
-        Err(e) => eprintln!("skipped: {e}"),
+    if let Some((m, _)) = test_fkd() {
+        u_turn_with(Box::new(m), &OptimizerConfig::defaults(), 4);
     }
 }

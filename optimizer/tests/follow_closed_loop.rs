@@ -70,19 +70,8 @@ fn oracle_model_follows_the_figure8() {
 /// The learned FKD: `models/fkd.onnx` of the repository (or `$FKD_TEST_MODEL`); skipped without one.
 #[test]
 fn fkd_model_follows_the_figure8() {
-    let file = std::env::var_os("FKD_TEST_MODEL")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| repo_file("models/fkd.onnx"));
-    if !file.is_file() {
-        eprintln!("skipped: no trained model at {} (set FKD_TEST_MODEL to use another)", file.display());
+    let Some((model, file)) = test_fkd() else {
         return;
-    }
-    let model = match fkd_learn::onnx_model::OnnxFkd::load(&file) {
-        Ok(m) => m,
-        Err(e) => {
-            eprintln!("skipped: {e}");
-            return;
-        }
     };
     let speed: f64 = std::env::var("FKD_TEST_SPEED").ok().and_then(|s| s.parse().ok()).unwrap_or(2.0);
     let path = figure8();

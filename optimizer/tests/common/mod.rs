@@ -20,6 +20,23 @@ pub fn repo_file(rel: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
 }
 
+/// The learned FKD for the closed-loop tests: `models/fkd.onnx` of the repository (or `$FKD_TEST_MODEL`);
+/// the model and its file, or `None` (the test is skipped, and says why) without one or when it does not load.
+pub fn test_fkd() -> Option<(fkd_learn::onnx_model::OnnxFkd, PathBuf)> {
+    let file = std::env::var_os("FKD_TEST_MODEL").map(PathBuf::from).unwrap_or_else(|| repo_file("models/fkd.onnx"));
+    if !file.is_file() {
+        eprintln!("skipped: no trained model at {} (set FKD_TEST_MODEL to use another)", file.display());
+        return None;
+    }
+    match fkd_learn::onnx_model::OnnxFkd::load(&file) {
+        Ok(m) => Some((m, file)),
+        Err(e) => {
+            eprintln!("skipped: {e}");
+            None
+        }
+    }
+}
+
 pub fn figure8() -> Path {
     Path::from_csv(&repo_file("paths/figure8.csv"), 0.05).expect("paths/figure8.csv")
 }
