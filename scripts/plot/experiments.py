@@ -50,6 +50,15 @@ def read_trace(d, rel):
     return tuple([float(r[k]) for r in rows] for k in ("t_s", "x", "y", "vx"))
 
 
+def save(fig, out, name):
+    """Lays out, writes `out/name` and closes the figure; returns the file written."""
+    fig.tight_layout()
+    fn = os.path.join(out, name)
+    fig.savefig(fn, dpi=DPI)
+    plt.close(fig)
+    return fn
+
+
 def ordered(names):
     return sorted(set(names), key=lambda n: ORDER.index(n) if n in ORDER else len(ORDER))
 
@@ -89,11 +98,7 @@ def fig3(d, out, tag, e):
                 if j == 0:
                     ax.set_ylabel(c, fontsize=8, color=COLORS.get(c, "k"))
         fig.suptitle(f"{path}: driven ground truth over the path (grey), every lap ({tag})", fontsize=9)
-        fig.tight_layout()
-        fn = os.path.join(out, f"fig3_{path}_{tag}.png")
-        fig.savefig(fn, dpi=DPI)
-        plt.close(fig)
-        written.append(fn)
+        written.append(save(fig, out, f"fig3_{path}_{tag}.png"))
     return written
 
 
@@ -125,11 +130,7 @@ def fig4(d, out, exps):
             ax.grid(True, alpha=0.3)
         axes[0].legend(fontsize=7)
         fig.suptitle(f"{path}: mean over laps; x at the top (one row per controller) = failed (left the path by > 1 m) or incomplete", fontsize=9)
-        fig.tight_layout()
-        fn = os.path.join(out, f"fig4_{path}.png")
-        fig.savefig(fn, dpi=DPI)
-        plt.close(fig)
-        written.append(fn)
+        written.append(save(fig, out, f"fig4_{path}.png"))
     return written
 
 
@@ -167,11 +168,7 @@ def fig6(d, out, exps):
     axes[1].legend(fontsize=7)
     axes[1].set_xlim(left=-0.5)
     fig.suptitle("Optimal connectivity: (0, 0) heading pi/2 at rest -> (-5, 0) heading 3 pi/2 at rest", fontsize=9)
-    fig.tight_layout()
-    fn = os.path.join(out, "fig6_connect.png")
-    fig.savefig(fn, dpi=DPI)
-    plt.close(fig)
-    return [fn]
+    return [save(fig, out, "fig6_connect.png")]
 
 
 def main(argv):
