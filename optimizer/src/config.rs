@@ -78,6 +78,21 @@ pub struct ConnectConfig {
     pub hold_steps: usize,
 }
 
+/// `[optimizer.commit]`: the committed controls of each plan (`crate::commit`).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CommitConfig {
+    /// Roll out through the controls the executor sends before the plan arrives (false: optimize them too).
+    pub enabled: bool,
+    /// At most this many steps are committed [steps of tau].
+    pub max_steps: usize,
+    /// The newest actuation older than this at the origin: nothing is committed [s].
+    pub max_actuation_age_s: f64,
+    /// Live optimizer: the plan is expected at the executor this long after its solve would end by the
+    /// recent solve times (updater and IPC hops) [s].
+    pub arrival_margin_s: f64,
+}
+
 /// `[optimizer]`.
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -86,6 +101,7 @@ pub struct OptimizerConfig {
     pub solver: SolverConfig,
     pub follow: FollowConfig,
     pub connect: ConnectConfig,
+    pub commit: CommitConfig,
 }
 
 /// A value outside its range, named by its dotted key.
@@ -130,6 +146,15 @@ impl OptimizerConfig {
         const POS: &str = "expected a finite number > 0";
         const NONNEG: &str = "expected a finite number >= 0";
         let (l, s, f, c) = (&self.limits, &self.solver, &self.follow, &self.connect);
+        let m = &self.commit;
+        check("optimizer.commit.max_steps", m.max_steps as f64, m.max_steps <= MAX_STEPS / 2, "expected 0..=50")?;
+        check(
+            "optimizer.commit.max_actuation_age_s",
+            m.max_actuation_age_s,
+            m.max_actuation_age_s > 0.0,
+            POS,
+        )?;
+        check("optimizer.commit.arrival_margin_s", m.arrival_margin_s, m.arrival_margin_s >= 0.0, NONNEG)?;
         check("optimizer.limits.wheelbase_m", l.wheelbase_m, l.wheelbase_m > 0.0, POS)?;
         check(
             "optimizer.limits.max_steer_rad",

@@ -92,8 +92,11 @@ impl Objective for FollowObjective<'_> {
         ROWS * n
     }
 
+    /// Over every step of the rollout; the first `controls.len() - params.len() / 2` are committed (their
+    /// state errors count, their controls are fixed, so their rows only move with the rollout).
     fn residuals(&self, params: &[f64], controls: &[Control], states: &[State], out: &mut [f64]) {
         let c = self.cfg;
+        let k = controls.len() - params.len() / 2;
         let (mut vp, mut wp) = (self.v0, self.w0);
         for (i, ((s, r), u)) in states.iter().zip(self.reference).zip(controls).enumerate() {
             let o = &mut out[ROWS * i..ROWS * (i + 1)];
@@ -103,8 +106,9 @@ impl Objective for FollowObjective<'_> {
             o[3] = c.w_speed * (r.v - s.vx);
             o[4] = c.w_dv * (u.v - vp);
             o[5] = c.w_domega * (u.omega - wp);
-            o[6] = c.w_reg * params[2 * i];
-            o[7] = c.w_reg * params[2 * i + 1];
+            let (p, q) = if i >= k { (params[2 * (i - k)], params[2 * (i - k) + 1]) } else { (0.0, 0.0) };
+            o[6] = c.w_reg * p;
+            o[7] = c.w_reg * q;
             vp = u.v;
             wp = u.omega;
         }
@@ -124,7 +128,10 @@ pub struct PathFollower {
     tau_s: f64,
     reference: Vec<RefPoint>,
     params: Vec<f64>,
+    /// Start time of the previous plan's first free (optimized) step: the warm start's reference.
     prev_t_ns: Option<u64>,
+    /// Steps of the last plan that were committed (not optimized).
+    committed_steps: usize,
     located: Option<Located>,
     last: Option<Solved>,
     name: String,
@@ -174,9 +181,10 @@ impl PathFollower {
             solver,
             n,
             tau_s,
-            reference: vec![RefPoint::default(); n],
+            reference: vec![RefPoint::default(); MAX_STEPS],
             params: vec![0.0; 2 * n],
             prev_t_ns: None,
+            committed_steps: 0,
             located: None,
             last: None,
             name,
@@ -197,9 +205,14 @@ impl PathFollower {
         self.n
     }
 
-    /// The reference of the last plan.
+    /// The reference of the last plan (one point per step, committed steps first).
     pub fn reference(&self) -> &[RefPoint] {
-        &self.reference
+        &self.reference[..self.committed_steps + self.n]
+    }
+
+    /// Steps of the last plan that were committed (fixed to [`Planner::commit`]'s controls).
+    pub fn committed_steps(&self) -> usize {
+        self.committed_steps
     }
 
     /// Where the last plan's origin state was on the path.
@@ -217,7 +230,8 @@ impl PathFollower {
         &self.params
     }
 
-    /// The warm start for a plan at `t_origin_ns`: true if the previous plan was shifted into `params`.
+    /// The warm start for a plan whose first free step starts at `t_origin_ns`: true if the previous plan was
+    /// shifted into `params`.
     fn warm_start(&mut self, t_origin_ns: u64) -> bool {
         let Some(prev) = self.prev_t_ns else { return false };
         if t_origin_ns < prev {
@@ -237,7 +251,8 @@ impl PathFollower {
     }
 
     fn cold_start(&mut self) {
-        for (i, r) in self.reference.iter().enumerate() {
+        let k = self.committed_steps;
+        for (i, r) in self.reference[k..k + self.n].iter().enumerate() {
             let v = r.v.max(self.cfg.v_min_mps + 0.1 * (self.map.v_max - self.cfg.v_min_mps));
             let (p, q) = self.map.params(Control { v, omega: v * r.kappa }, self.solver.param_clip);
             self.params[2 * i] = p;
@@ -261,27 +276,34 @@ impl Planner for PathFollower {
         let xi = history[HISTORY - 1];
         let loc = self.localizer.locate(&self.path, xi.x, xi.y, xi.theta);
         self.located = Some(loc);
-        build_reference(&self.path, loc.progress, xi.theta, self.speed_mps, self.tau_s, &mut self.reference);
-        if !self.warm_start(t_origin_ns) {
+        let free = self.n;
+        let k = self.engine.committed().len().min(MAX_STEPS - free);
+        self.committed_steps = k;
+        let total = k + free;
+        build_reference(&self.path, loc.progress, xi.theta, self.speed_mps, self.tau_s, &mut self.reference[..total]);
+        let t_free_ns = t_origin_ns + (k as f64 * self.tau_s * 1e9).round() as u64;
+        if !self.warm_start(t_free_ns) {
             self.cold_start();
         }
         self.engine.history[0] = *history;
-        let obj = FollowObjective { reference: &self.reference, v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
-        let n = self.n;
-        let solved = match self.engine.solve(&obj, self.map, Horizon::per_step(n), &self.params, &self.solver) {
+        let obj =
+            FollowObjective { reference: &self.reference[..total], v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
+        let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params, &self.solver);
+        self.engine.set_committed(&[]);
+        let solved = match r {
             Ok(s) => s,
             Err(e) => {
                 self.prev_t_ns = None;
                 return Err(e);
             }
         };
-        let e = &self.engine;
+        let (e, n) = (&self.engine, total);
         if !(e.best_controls[..n].iter().all(Control::is_finite) && e.best_states[..n].iter().all(State::is_finite)) {
             self.prev_t_ns = None;
             return Err(PlanError::NonFinitePlan("the best plan has a non-finite control or state".into()));
         }
-        self.params.copy_from_slice(&e.best_params[..2 * n]);
-        self.prev_t_ns = Some(t_origin_ns);
+        self.params.copy_from_slice(&e.best_params[..2 * free]);
+        self.prev_t_ns = Some(t_free_ns);
         self.last = Some(solved);
         out.controls.extend_from_slice(&e.best_controls[..n]);
         out.predicted.extend_from_slice(&e.best_states[..n]);
@@ -291,8 +313,13 @@ impl Planner for PathFollower {
         Ok(())
     }
 
+    fn commit(&mut self, committed: &[Control]) {
+        self.engine.set_committed(committed);
+    }
+
     fn reset(&mut self) {
         self.localizer = Localizer::new(self.cfg.localizer_back_m, self.cfg.localizer_ahead_m);
+        self.engine.set_committed(&[]);
         self.prev_t_ns = None;
         self.located = None;
         self.last = None;

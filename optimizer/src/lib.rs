@@ -16,6 +16,7 @@
 //! See `optimizer/README.md` for the problems, the choices and the measured figures.
 
 pub mod baselines;
+pub mod commit;
 pub mod config;
 pub mod connect;
 pub mod controller;
@@ -114,6 +115,13 @@ pub trait Planner {
 
     /// Forgets warm starts and progress (a new run, or the car was moved).
     fn reset(&mut self);
+
+    /// The controls the car will execute from the origin state on, whatever the next plan says (see
+    /// [`commit::Commitment`]): step `i` of them is in force over `[t(ξ) + i τ, t(ξ) + (i + 1) τ)`. Applies
+    /// to the next [`Planner::plan`] call only. A planner that predicts with a model rolls out through them
+    /// and optimizes only the steps after them, so its prediction starts from the state the car will really
+    /// be in; its plan then begins with them. Default: ignored (the baselines look at the present state only).
+    fn commit(&mut self, _committed: &[Control]) {}
 }
 
 /// Checks a history before it reaches a model.

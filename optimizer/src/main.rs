@@ -7,7 +7,9 @@ use clap::Parser;
 use fkd_common::cli::{exit_on_error, parse_pose, shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
 use fkd_common::ipc::{self, Pub, Sub};
-use fkd_common::{ControlPlan, State, StateEstimate};
+use fkd_common::{Actuation, ControlPlan, ControlQueue, State, StateEstimate};
+use fkd_optimizer::commit::Commitment;
+use fkd_optimizer::config::OptimizerConfig;
 use fkd_optimizer::controller::{build_planner, load_path, resolve_file, Controller, Task, TaskConfig};
 use fkd_optimizer::history::StateHistory;
 use fkd_optimizer::plan_message::control_plan;
@@ -24,7 +26,9 @@ use fkd_optimizer::{Plan, PlanStatus, HISTORY};
 states the model predicts for the controls against the reference along the path at the desired speed) or \
 optimal connectivity (eq. 9: reach a goal pose at rest in minimum time). Publishes each plan on <prefix>/plan \
 with the origin state's measurement time, the predicted states, cost, iterations and solve time; fkd-updater \
-turns it into the executor's queue. A non-finite state or model output publishes nothing (the error is \
+turns it into the executor's queue. It also reads <prefix>/actuation and <prefix>/queue: the controls the \
+executor sends before a new plan can reach it are committed, the model is rolled out through them and only \
+the steps after them are optimized ([optimizer.commit]). A non-finite state or model output publishes nothing (the error is \
 counted and logged) and the executor's watchdog stops the car. Without flags the task comes from [task]."
 )]
 struct Args {
@@ -92,6 +96,11 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let node = ipc::node("fkd-optimizer", &prefix)?;
     let states: Sub<StateEstimate> = Sub::new(&node, &prefix, &ipc::STATE)?;
     let plan_pub: Pub<ControlPlan> = Pub::new(&node, &prefix, &ipc::PLAN)?;
+    let actuations: Sub<Actuation> = Sub::new(&node, &prefix, &ipc::ACTUATION)?;
+    let queues: Sub<ControlQueue> = Sub::new(&node, &prefix, &ipc::QUEUE)?;
+    let commit_cfg = OptimizerConfig::from_config(&cfg)?.commit;
+    let mut commitment = Commitment::new(tau_ns, s_to_ns(commit_cfg.max_actuation_age_s));
+    let mut committed = Vec::with_capacity(fkd_common::MAX_STEPS);
     let clock = MonotonicClock;
     let what = match &task {
         Task::Follow { path, speed_mps } => {
@@ -140,6 +149,12 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
+        while let Ok(Some(a)) = actuations.recv() {
+            commitment.on_actuation(&a);
+        }
+        if let Ok(Some(q)) = queues.latest() {
+            commitment.on_queue(&q);
+        }
         let Some(origin) = latest.filter(|e| Some(e.seq) != planned_seq) else {
             clock.sleep_until(clock.now_ns() + poll_ns);
             continue;
@@ -156,6 +171,11 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
         };
         let t0 = clock.now_ns();
+        if commit_cfg.enabled && !resting {
+            let arrive = t0 + times.recent_max_ns(8) + s_to_ns(commit_cfg.arrival_margin_s);
+            commitment.committed(t_origin, arrive, commit_cfg.max_steps, &mut committed);
+            planner.commit(&committed);
+        }
         let r = if resting { Ok(rest_plan(&mut plan, &hist)) } else { planner.plan(&hist, t_origin, &mut plan) };
         let solve_ns = clock.now_ns() - t0;
         match r {

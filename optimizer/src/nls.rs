@@ -157,6 +157,8 @@ pub struct Solved {
 pub struct Engine {
     pub model: Box<dyn ForwardModel + Send>,
     pub history: [[State; HISTORY]; 1],
+    /// Committed controls (see [`Engine::set_committed`]): the first steps of every rollout, not optimized.
+    committed: Vec<Control>,
     controls: Vec<Control>,
     states: Vec<State>,
     res: Vec<f64>,
@@ -182,6 +184,7 @@ impl Engine {
         Self {
             model,
             history: [[State::default(); HISTORY]],
+            committed: Vec::with_capacity(MAX_STEPS),
             controls: vec![Control::default(); cand * MAX_STEPS],
             states: vec![State::default(); cand * MAX_STEPS],
             res: vec![0.0; cand * rows],
@@ -201,6 +204,26 @@ impl Engine {
         }
     }
 
+    /// Fixes the first `controls.len()` steps of every rollout to `controls`: what the car executes from the
+    /// origin state on before this solve's plan can reach the executor (the controls already sent, and those
+    /// of the queue in force until the new plan arrives). The parameters then describe the steps after them,
+    /// every rollout is `committed + hz.n` steps long, and an objective is given all of its controls and
+    /// states (the parameters of the free steps only). At most `MAX_STEPS - hz.n` are used by a solve.
+    pub fn set_committed(&mut self, controls: &[Control]) {
+        self.committed.clear();
+        self.committed.extend_from_slice(&controls[..controls.len().min(MAX_STEPS)]);
+    }
+
+    /// The committed controls of the next solves.
+    pub fn committed(&self) -> &[Control] {
+        &self.committed
+    }
+
+    /// Steps of every rollout of a solve over `hz`: the committed ones and `hz.n` free ones.
+    pub fn total(&self, hz: Horizon) -> usize {
+        self.committed.len() + hz.n
+    }
+
     fn begin(&mut self) {
         self.have_last = false;
         self.best_cost = f64::INFINITY;
@@ -210,6 +233,7 @@ impl Engine {
     }
 
     fn keep_if_best(&mut self, params: &[f64], cand: usize, n: usize, cost: f64) {
+        // `n`: the total steps of a rollout (committed + free).
         if cost < self.best_cost {
             self.best_cost = cost;
             self.best_params[..params.len()].copy_from_slice(params);
@@ -227,7 +251,7 @@ impl Engine {
         params: &[f64],
         max_evals: u32,
     ) -> Result<(), ArgminError> {
-        let n = hz.n;
+        let (k, n) = (self.committed.len(), self.total(hz));
         let rows = obj.rows(n);
         let m = hz.params();
         if self.have_last && self.last_params[..m] == *params {
@@ -238,7 +262,8 @@ impl Engine {
         }
         self.evaluations += 1;
         hz.expand(params, &mut self.pq);
-        map.controls(&self.pq[..2 * n], &mut self.controls[..n]);
+        self.controls[..k].copy_from_slice(&self.committed);
+        map.controls(&self.pq[..2 * hz.n], &mut self.controls[k..n]);
         let finite = match self.model.rollout(&self.history, &self.controls[..n], n, &mut self.states[..n]) {
             Ok(()) => true,
             Err(ModelError::NonFinite { .. }) => false,
@@ -249,7 +274,7 @@ impl Engine {
             }
         };
         let out = &mut self.last_res[..rows];
-        obj.residuals(&self.pq[..2 * n], &self.controls[..n], &self.states[..n], out);
+        obj.residuals(&self.pq[..2 * hz.n], &self.controls[..n], &self.states[..n], out);
         if finite && out.iter().all(|r| r.is_finite()) && self.states[..n].iter().all(State::is_finite) {
             let cost = out.iter().map(|r| r * r).sum();
             self.keep_if_best(params, 0, n, cost);
@@ -271,7 +296,7 @@ impl Engine {
         params: &[f64],
         h: f64,
     ) -> Result<(), ModelError> {
-        let n = hz.n;
+        let (k, n, f) = (self.committed.len(), self.total(hz), hz.n);
         let rows = obj.rows(n);
         let m = hz.params();
         let batch = m + 1;
@@ -281,14 +306,16 @@ impl Engine {
             if b > 0 {
                 pp[b - 1] += h;
             }
-            let pq = &mut self.pq[b * 2 * n..(b + 1) * 2 * n];
+            let pq = &mut self.pq[b * 2 * f..(b + 1) * 2 * f];
             hz.expand(pp, pq);
-            map.controls(pq, &mut self.controls[b * n..(b + 1) * n]);
+            let cand = &mut self.controls[b * n..(b + 1) * n];
+            cand[..k].copy_from_slice(&self.committed);
+            map.controls(pq, &mut cand[k..]);
         }
         self.model.rollout(&self.history, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
         for b in 0..batch {
             obj.residuals(
-                &self.pq[b * 2 * n..(b + 1) * 2 * n],
+                &self.pq[b * 2 * f..(b + 1) * 2 * f],
                 &self.controls[b * n..(b + 1) * n],
                 &self.states[b * n..(b + 1) * n],
                 &mut self.res[b * rows..(b + 1) * rows],
@@ -313,7 +340,7 @@ impl Engine {
         params: &[f64],
         h: f64,
     ) -> Result<DMatrix<f64>, ArgminError> {
-        let n = hz.n;
+        let n = self.total(hz);
         let rows = obj.rows(n);
         self.jacobians += 1;
         if let Err(e) = self.jacobian_rollout(obj, map, hz, params, h) {
@@ -340,6 +367,7 @@ impl Engine {
         cfg: &SolverConfig,
     ) -> Result<Solved, PlanError> {
         self.begin();
+        self.committed.truncate(MAX_STEPS.saturating_sub(hz.n));
         let argmin_err = |e: ArgminError| PlanError::Config(format!("solver setup: {e}"));
         let ls = BacktrackingLineSearch::new(ArmijoCondition::new(cfg.armijo_c).map_err(argmin_err)?)
             .rho(cfg.backtrack_rho)
@@ -395,7 +423,7 @@ impl<O: Objective> Operator for Nls<'_, O> {
     fn apply(&self, p: &DVector<f64>) -> Result<DVector<f64>, ArgminError> {
         let mut e = self.eng.borrow_mut();
         e.evaluate(self.obj, &self.map, self.hz, p.as_slice(), self.max_evals)?;
-        Ok(DVector::from_column_slice(&e.last_res[..self.obj.rows(self.hz.n)]))
+        Ok(DVector::from_column_slice(&e.last_res[..self.obj.rows(e.total(self.hz))]))
     }
 }
 

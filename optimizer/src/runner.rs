@@ -54,6 +54,13 @@ impl SolveTimes {
         self.n += 1;
     }
 
+    /// The longest of the last `k` solve times [ns] (0 when none): what the next solve is expected to take at
+    /// most, for the committed controls' arrival time.
+    pub fn recent_max_ns(&self, k: usize) -> u64 {
+        let m = self.len().min(k);
+        (1..=m).map(|j| self.ring[(self.n - j) % Self::CAPACITY]).max().unwrap_or(0)
+    }
+
     /// Solve times kept.
     pub fn len(&self) -> usize {
         self.n.min(Self::CAPACITY)

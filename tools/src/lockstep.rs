@@ -13,7 +13,10 @@
 //! published at solve start + latency, with the provenance of its origin estimate, and passes through the
 //! [`UpdaterCore`] (drop the elapsed controls, absolute slot times) to the executor's queue. The next solve
 //! starts when the plan is published, or `min_replan_period_s` after the previous start if that is later
-//! (default 0: as fast as it solves). A planner error publishes nothing (counted): the executor runs out its
+//! (default 0: as fast as it solves). Before each solve the driver tells the planner its committed controls
+//! ([`Commitment`], `[optimizer.commit]`): the executor's actuations and the queue in force up to the time the
+//! plan will be published (solve start + the latency charged: the fixed latency, or with measured latency the
+//! last solve's). A planner error publishes nothing (counted): the executor runs out its
 //! queue and its watchdog brakes, as live.
 
 use std::collections::VecDeque;
@@ -25,12 +28,14 @@ use fkd_common::estimate_flags::VALID;
 use fkd_common::geometry::Path;
 use fkd_common::record::{RecordError, Stream, Writer};
 use fkd_common::{
-    Actuation, ControlPlan, ControlQueue, GroundTruth, SensorSample, State, StateEstimate, VescTelemetry,
+    Actuation, Control, ControlPlan, ControlQueue, GroundTruth, SensorSample, State, StateEstimate, VescTelemetry,
 };
 use fkd_estimator::{EstimatorConfig, EstimatorCore};
 use fkd_executor::core::{ExecutorConfig, ExecutorCore};
 use fkd_executor::link::{LinkError, VescLink};
 use fkd_executor::Executor;
+use fkd_optimizer::commit::Commitment;
+use fkd_optimizer::config::{CommitConfig, OptimizerConfig};
 use fkd_optimizer::history::StateHistory;
 use fkd_optimizer::plan_message::control_plan;
 use fkd_optimizer::{Plan, Planner, HISTORY};
@@ -286,13 +291,28 @@ pub struct PlannerDriver {
     last_error: Option<String>,
     /// Wall-clock time of every solve [s] (the harness's p50 / p99).
     solve_times_s: Vec<f64>,
+    commit_cfg: CommitConfig,
+    commitment: Commitment,
+    committed: Vec<Control>,
+    /// The latency charged to the last solve (the arrival estimate with measured latency).
+    last_charged_ns: u64,
 }
 
 impl PlannerDriver {
-    pub fn new(planner: Box<dyn Planner>, cfg: LockstepConfig, updater: &UpdaterConfig, sensor_hz: f64) -> Self {
+    pub fn new(
+        planner: Box<dyn Planner>,
+        cfg: LockstepConfig,
+        updater: &UpdaterConfig,
+        commit: CommitConfig,
+        sensor_hz: f64,
+    ) -> Self {
         let tau_ns = s_to_ns(planner.tau_s());
         let capacity = (cfg.history_s * sensor_hz).ceil() as usize + 8;
         Self {
+            commit_cfg: commit,
+            commitment: Commitment::new(tau_ns, s_to_ns(commit.max_actuation_age_s)),
+            committed: Vec::with_capacity(fkd_common::MAX_STEPS),
+            last_charged_ns: s_to_ns(cfg.latency_s),
             planner,
             cfg,
             history: StateHistory::new(capacity, s_to_ns(cfg.history_max_gap_s)),
@@ -350,6 +370,7 @@ impl PlannerDriver {
         match r {
             Ok(q) => {
                 sink.queue(&q)?;
+                self.commitment.on_queue(&q);
                 Ok(Some(q))
             }
             Err(_) => Ok(None),
@@ -366,6 +387,14 @@ impl PlannerDriver {
                 return;
             }
         };
+        if self.commit_cfg.enabled {
+            let arrive = t + match self.cfg.latency {
+                LatencyMode::Fixed => s_to_ns(self.cfg.latency_s),
+                LatencyMode::Measured => self.last_charged_ns,
+            };
+            self.commitment.committed(t0, arrive, self.commit_cfg.max_steps, &mut self.committed);
+            self.planner.commit(&self.committed);
+        }
         let wall = Instant::now();
         let r = self.planner.plan(&self.buf, t0, &mut self.plan);
         let wall_s = wall.elapsed().as_secs_f64();
@@ -378,6 +407,7 @@ impl PlannerDriver {
         self.stats.wall_solve_max_s = self.stats.wall_solve_max_s.max(wall_s);
         self.solve_times_s.push(wall_s);
         self.stats.charged_total_s += charged_ns as f64 * 1e-9;
+        self.last_charged_ns = charged_ns;
         let t_pub = t + charged_ns;
         self.next_solve_ns = t_pub.max(t + s_to_ns(self.cfg.min_replan_period_s));
         match r {
@@ -426,7 +456,8 @@ impl Driver {
             return Err(LockstepError::Param(format!("planner {}: tau {tau} s is not positive", planner.name())));
         }
         let sim = SimParams::from_config(cfg)?;
-        Ok(Driver::Planner(Box::new(PlannerDriver::new(planner, lc, &up, sim.sensor_hz))))
+        let commit = OptimizerConfig::from_config(cfg).map_err(|e| LockstepError::Param(e.to_string()))?.commit;
+        Ok(Driver::Planner(Box::new(PlannerDriver::new(planner, lc, &up, commit, sim.sensor_hz))))
     }
 }
 
@@ -592,6 +623,9 @@ impl Lockstep {
             self.stats.brake_periods += 1;
         }
         sink.actuation(&act)?;
+        if let Driver::Planner(d) = &mut self.driver {
+            d.commitment.on_actuation(&act);
+        }
         for t in tel {
             self.stats.telemetry += 1;
             sink.telemetry(t)?;
