@@ -148,12 +148,7 @@ impl OptimizerConfig {
         let (l, s, f, c) = (&self.limits, &self.solver, &self.follow, &self.connect);
         let m = &self.commit;
         check("optimizer.commit.max_steps", m.max_steps as f64, m.max_steps <= MAX_STEPS / 2, "expected 0..=50")?;
-        check(
-            "optimizer.commit.max_actuation_age_s",
-            m.max_actuation_age_s,
-            m.max_actuation_age_s > 0.0,
-            POS,
-        )?;
+        check("optimizer.commit.max_actuation_age_s", m.max_actuation_age_s, m.max_actuation_age_s > 0.0, POS)?;
         check("optimizer.commit.arrival_margin_s", m.arrival_margin_s, m.arrival_margin_s >= 0.0, NONNEG)?;
         check("optimizer.limits.wheelbase_m", l.wheelbase_m, l.wheelbase_m > 0.0, POS)?;
         check(

@@ -286,8 +286,7 @@ impl Planner for PathFollower {
             self.cold_start();
         }
         self.engine.history[0] = *history;
-        let obj =
-            FollowObjective { reference: &self.reference[..total], v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
+        let obj = FollowObjective { reference: &self.reference[..total], v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
         let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params, &self.solver);
         self.engine.set_committed(&[]);
         let solved = match r {
@@ -431,6 +430,32 @@ mod tests {
         f.cold_start();
         let c = f.map.control(f.params()[0], f.params()[1]);
         assert!((c.v - f.reference()[0].v).abs() < 1e-6 && (c.omega - c.v * f.reference()[0].kappa).abs() < 1e-6);
+    }
+
+    #[test]
+    fn committed_controls_lead_the_plan_and_the_rollout_goes_through_them() {
+        let path = figure8();
+        let mut f = follower(path.clone(), 2.0);
+        let mut plan = Plan::new();
+        let hist = on_path(&path, 1.0, 2.0, 0.0);
+        // Three committed steps that steer hard left: the model must roll out through them.
+        let committed = [Control { v: 2.0, omega: 1.5 }; 3];
+        f.commit(&committed);
+        f.plan(&hist, 1_000_000_000, &mut plan).unwrap();
+        let n = f.horizon_steps();
+        assert_eq!((plan.controls.len(), plan.predicted.len(), f.committed_steps()), (n + 3, n + 3, 3));
+        assert_eq!(&plan.controls[..3], &committed);
+        assert_eq!(f.reference().len(), n + 3);
+        let cfg = OptimizerConfig::defaults();
+        let mut m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+        let mut expect = [State::default(); 3];
+        m.rollout(&[hist], &committed, 3, &mut expect).unwrap();
+        for (a, b) in plan.predicted[..3].iter().zip(&expect) {
+            assert!((a.x - b.x).abs() < 1e-9 && (a.theta - b.theta).abs() < 1e-9, "{a:?} vs {b:?}");
+        }
+        // The next plan without a commit optimizes every step again (a commit applies to one plan only).
+        f.plan(&hist, 1_050_000_000, &mut plan).unwrap();
+        assert_eq!((plan.controls.len(), f.committed_steps()), (n, 0));
     }
 
     #[test]

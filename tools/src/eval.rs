@@ -64,6 +64,8 @@ pub struct RunOutcome {
     pub error: Option<String>,
     /// Where the trace was written (set by [`RunOutcome::write_trace`]).
     pub trace_file: Option<String>,
+    /// Weaving: RMS of the commanded steering rate above its 0.5 s moving mean [rad/s] ([`steer_hf_rms`]).
+    pub steer_hf_rms_radps: f64,
     /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
     #[serde(skip)]
     pub trace: Vec<[f64; 4]>,
@@ -87,6 +89,7 @@ impl RunOutcome {
             self.error = last_error;
         }
         self.trace = decimate(trace, trace_hz);
+        self.steer_hf_rms_radps = steer_hf_rms(&trace.actuation);
     }
 
     /// Writes the trace as CSV to `file` and records its path relative to `out`.
@@ -95,6 +98,66 @@ impl RunOutcome {
         self.trace_file = Some(file.strip_prefix(out).unwrap_or(file).display().to_string());
         Ok(())
     }
+}
+
+/// The high-frequency energy of the steering a run commanded: the RMS over the run of the steering rate
+/// (between consecutive executor periods, `steer` after the executor's limits) minus its centred moving
+/// mean over 0.5 s (11 periods at 20 Hz). Following a path's curvature changes the rate slowly and leaves
+/// little; a controller that weaves or chatters (the rate flips sign period after period) leaves most of its
+/// rate in it. Braking periods are skipped. NaN with fewer than 12 driving periods.
+pub fn steer_hf_rms(actuation: &[fkd_common::Actuation]) -> f64 {
+    const HALF: usize = 5;
+    let drive: Vec<&fkd_common::Actuation> =
+        actuation.iter().filter(|a| a.mode != fkd_common::actuation_mode::BRAKE).collect();
+    let rate: Vec<f64> = drive
+        .windows(2)
+        .filter_map(|w| {
+            let dt = w[1].t_ns.saturating_sub(w[0].t_ns) as f64 * 1e-9;
+            (dt > 0.0 && dt < 0.2).then(|| (w[1].steer - w[0].steer) / dt)
+        })
+        .collect();
+    if rate.len() < 2 * HALF + 1 {
+        return f64::NAN;
+    }
+    let mut sum = 0.0;
+    let mut n = 0usize;
+    for i in HALF..rate.len() - HALF {
+        let mean = rate[i - HALF..=i + HALF].iter().sum::<f64>() / (2 * HALF + 1) as f64;
+        sum += (rate[i] - mean).powi(2);
+        n += 1;
+    }
+    (sum / n as f64).sqrt()
+}
+
+/// The bounds of the deployment check ([`fitness`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FitnessBounds {
+    /// Every lap of every run within this Hausdorff distance of the path [m].
+    pub max_hausdorff_m: f64,
+    /// Every run's steering high-frequency RMS ([`steer_hf_rms`]) at most this [rad/s].
+    pub max_steer_hf_radps: f64,
+}
+
+/// The deployment check's verdict on a set of runs: fit to drive when every run completed its laps within
+/// the bounds; else every reason, one per run and bound.
+pub fn fitness(runs: &[FollowRun], b: FitnessBounds) -> (bool, Vec<String>) {
+    let mut why = Vec::new();
+    for r in runs {
+        let case = format!("{} {} at {} m/s", r.controller, r.path, r.speed_mps);
+        if r.status != "ok" {
+            why.push(format!("{case}: {} ({}/{} laps)", r.status, r.laps_completed, r.laps_requested));
+            continue;
+        }
+        let h = r.worst_hausdorff_m.unwrap_or(f64::NAN);
+        if !(h <= b.max_hausdorff_m) {
+            why.push(format!("{case}: Hausdorff {h:.3} m > {:.3} m (tracking)", b.max_hausdorff_m));
+        }
+        let hf = r.outcome.steer_hf_rms_radps;
+        if !(hf <= b.max_steer_hf_radps) {
+            why.push(format!("{case}: steering HF {hf:.2} rad/s > {:.2} rad/s (weaving)", b.max_steer_hf_radps));
+        }
+    }
+    (why.is_empty() && !runs.is_empty(), why)
 }
 
 /// Means over the laps of a run that succeeded.
@@ -315,8 +378,8 @@ pub fn follow_markdown(runs: &[FollowRun]) -> String {
     for p in paths {
         s.push_str(&format!(
             "\n**{p}** (means over the laps; `FAILED`: left the path by more than 1 m, not averaged)\n\n\
-| v [m/s] | controller | status | laps | Hausdorff [m] | worst lap [m] | mean dist. [m] | p95 \\|lat\\| [m] | lap time [s] | solve p50 / p99 [ms] |\n\
-|---|---|---|---|---|---|---|---|---|---|\n"
+| v [m/s] | controller | status | laps | Hausdorff [m] | worst lap [m] | mean dist. [m] | p95 \\|lat\\| [m] | lap time [s] | solve p50 / p99 [ms] | steer HF [rad/s] |\n\
+|---|---|---|---|---|---|---|---|---|---|---|\n"
         ));
         for r in runs.iter().filter(|r| r.path == p) {
             let solve = if r.outcome.solve.count > 0 {
@@ -340,8 +403,12 @@ pub fn follow_markdown(runs: &[FollowRun]) -> String {
                 None => Default::default(),
             };
             s.push_str(&format!(
-                "| {} | {} | {status} | {}/{} | {h} | {w} | {md} | {p95} | {lt} | {solve} |\n",
-                r.speed_mps, r.controller, r.laps_completed, r.laps_requested
+                "| {} | {} | {status} | {}/{} | {h} | {w} | {md} | {p95} | {lt} | {solve} | {} |\n",
+                r.speed_mps,
+                r.controller,
+                r.laps_completed,
+                r.laps_requested,
+                f3(r.outcome.steer_hf_rms_radps)
             ));
         }
     }
@@ -584,4 +651,68 @@ the goal and slower than {} m/s; final errors {} s after reaching (or at the {} 
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fkd_common::{actuation_mode, Actuation};
+
+    fn acts(steer: impl Fn(usize) -> f64, n: usize) -> Vec<Actuation> {
+        (0..n)
+            .map(|k| Actuation {
+                t_ns: k as u64 * 50_000_000,
+                steer: steer(k),
+                mode: actuation_mode::DRIVE,
+                ..Default::default()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn steering_hf_is_small_for_smooth_steering_and_large_for_chatter() {
+        // A slow sweep (0.2 Hz, 0.3 rad) against the same plus a 0.02 rad alternation every period.
+        let smooth = acts(|k| 0.3 * (k as f64 * 0.05 * 0.4 * std::f64::consts::PI).sin(), 200);
+        let chatter = acts(
+            |k| 0.3 * (k as f64 * 0.05 * 0.4 * std::f64::consts::PI).sin() + if k % 2 == 0 { 0.02 } else { -0.02 },
+            200,
+        );
+        let (a, b) = (steer_hf_rms(&smooth), steer_hf_rms(&chatter));
+        assert!(a < 0.01, "{a}");
+        // A 0.04 rad step every 50 ms is a 0.8 rad/s rate flipping sign.
+        assert!((b - 0.8).abs() < 0.1, "{b}");
+        // Braking periods are skipped; too few periods give NaN.
+        let mut braking = chatter.clone();
+        for a in braking.iter_mut() {
+            a.mode = actuation_mode::BRAKE;
+        }
+        assert!(steer_hf_rms(&braking).is_nan());
+    }
+
+    #[test]
+    fn fitness_names_every_run_and_bound_that_fails() {
+        let run = |path: &str, status: &str, h: f64, hf: f64| FollowRun {
+            controller: "optim-fkd".into(),
+            path: path.into(),
+            path_file: String::new(),
+            speed_mps: 2.5,
+            laps_requested: 1,
+            laps_completed: usize::from(status == "ok"),
+            status: status.into(),
+            max_distance_m: h,
+            laps: Vec::new(),
+            mean: None,
+            worst_hausdorff_m: Some(h),
+            outcome: RunOutcome { steer_hf_rms_radps: hf, ..Default::default() },
+        };
+        let b = FitnessBounds { max_hausdorff_m: 0.1, max_steer_hf_radps: 1.0 };
+        assert_eq!(fitness(&[run("a", "ok", 0.05, 0.3), run("b", "ok", 0.09, 0.9)], b), (true, vec![]));
+        let (fit, why) =
+            fitness(&[run("a", "ok", 0.12, 1.2), run("b", "failed", 1.5, 0.1), run("c", "ok", 0.05, 0.2)], b);
+        assert!(!fit);
+        assert_eq!(why.len(), 3, "{why:?}");
+        assert!(why[0].contains("a at 2.5 m/s") && why[0].contains("0.120 m > 0.100 m"), "{why:?}");
+        assert!(why[1].contains("weaving") && why[2].contains("b at 2.5 m/s: failed"), "{why:?}");
+        assert!(!fitness(&[], b).0, "no runs is not fit");
+    }
 }

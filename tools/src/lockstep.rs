@@ -247,6 +247,8 @@ pub struct PlannerStats {
     pub wall_solve_max_s: f64,
     /// Simulated time charged per solve [s], summed.
     pub charged_total_s: f64,
+    /// Committed controls handed to the planner ([`Planner::commit`]), summed over the solves.
+    pub committed_steps: u64,
 }
 
 /// Counts of a lockstep run.
@@ -394,6 +396,7 @@ impl PlannerDriver {
             };
             self.commitment.committed(t0, arrive, self.commit_cfg.max_steps, &mut self.committed);
             self.planner.commit(&self.committed);
+            self.stats.committed_steps += self.committed.len() as u64;
         }
         let wall = Instant::now();
         let r = self.planner.plan(&self.buf, t0, &mut self.plan);

@@ -179,3 +179,41 @@ fn the_ikd_follower_plans_through_the_lockstep() {
     assert_eq!(run.trace.last_plan.unwrap().len, 10);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+#[test]
+fn with_a_long_latency_the_committed_controls_keep_the_optimizer_from_weaving() {
+    // The bicycle optimizer on the figure 8 at 2 m/s with a 60 ms sensor latency (issue 13's car has it): with
+    // the 20 ms solve each plan reaches the executor 80 ms after its origin. Optimizing those first steps as if
+    // they were free puts the corrections where they are never executed; measured (deterministic lockstep,
+    // seed 1): Hausdorff 0.045 m with the committed controls, 0.313 m without (the car weaves).
+    let path = figure8();
+    let mut h = Vec::new();
+    for enabled in [true, false] {
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str(
+            &format!("[sim]\nsensor_latency_s = 0.06\n[optimizer.commit]\nenabled = {enabled}\n"),
+            "test.toml",
+        )
+        .unwrap();
+        let planner =
+            build_planner(&cfg, &Controller::Optim(fkd_tools::closed_loop::ModelKind::Bicycle), &path, 2.0).unwrap();
+        let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
+        let p = run.stats.planner;
+        eprintln!("commit {enabled}: {:?}\n{p:?}", run.metrics.laps);
+        assert_eq!(run.metrics.laps.len(), 1, "{:?}", run.metrics);
+        assert_eq!(p.plan_errors, 0, "{p:?}");
+        // The plan holds the committed steps first, then the 20 free ones: 80 ms from the origin to the
+        // plan's arrival commit 1 to 3 steps of 50 ms.
+        let plan = run.trace.last_plan.as_deref().unwrap();
+        let per_plan = p.committed_steps as f64 / p.solves as f64;
+        if enabled {
+            assert!((1.0..=3.0).contains(&per_plan), "{per_plan} committed steps per plan");
+            assert!(plan.len as usize > 20, "last plan {} steps", plan.len);
+        } else {
+            assert_eq!((p.committed_steps, plan.len), (0, 20));
+        }
+        h.push(run.metrics.laps[0].hausdorff_m);
+    }
+    assert!(h[0] < 0.08, "with the committed controls: Hausdorff {:.3} m", h[0]);
+    assert!(h[1] > 2.0 * h[0], "without them the car weaves: {:.3} m against {:.3} m", h[1], h[0]);
+}

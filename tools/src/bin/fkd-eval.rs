@@ -11,7 +11,8 @@ use fkd_common::cli::{exit_on_error, parse_pose, SystemArgs};
 use fkd_common::config::ConfigFile;
 use fkd_tools::closed_loop::Controller;
 use fkd_tools::eval::{
-    connect_all, connect_csv, connect_markdown, follow_all, follow_laps_csv, follow_markdown, ConnectSpec, FollowSpec,
+    connect_all, connect_csv, connect_markdown, fitness, follow_all, follow_laps_csv, follow_markdown, ConnectSpec,
+    FitnessBounds, FollowSpec,
 };
 
 #[derive(Parser, Debug)]
@@ -83,6 +84,14 @@ struct FollowArgs {
     /// Rate of the written traces [Hz].
     #[arg(long, default_value_t = 20.0)]
     trace_hz: f64,
+    /// Deployment check: after the runs, say whether the controller is fit to drive: every run completes its
+    /// laps, every lap within this Hausdorff distance [m] and ...
+    #[arg(long, value_name = "M")]
+    fit_hausdorff: Option<f64>,
+    /// ... every run's steering high-frequency RMS (weaving) at most this [rad/s]. Writes OUT/TAG_fitness.md;
+    /// exit status 3 when not fit.
+    #[arg(long, value_name = "RAD_PER_S", default_value_t = 1.0, requires = "fit_hausdorff")]
+    fit_steer_hf: f64,
     #[command(flatten)]
     common: Common,
 }
@@ -239,6 +248,37 @@ fn follow(a: FollowArgs) -> Res<()> {
     write(&out.join(format!("{tag}_summary.md")), &follow_markdown(&runs))?;
     let bad = runs.iter().filter(|r| r.status != "ok").count();
     eprintln!("fkd-eval: {} runs ({bad} not ok) in {wall_s:.1} s -> {}/{tag}.json", runs.len(), out.display());
+    if let Some(h) = a.fit_hausdorff {
+        let b = FitnessBounds { max_hausdorff_m: h, max_steer_hf_radps: a.fit_steer_hf };
+        let (fit, why) = fitness(&runs, b);
+        let mut text = format!(
+            "# Deployment check\n\n{} runs (bounds: every lap within {h} m Hausdorff, steering HF <= {} rad/s, \
+             all laps completed; configs {:?}, model {})\n\n",
+            runs.len(),
+            a.fit_steer_hf,
+            a.common.sys.configs,
+            a.common.fkd_model.display()
+        );
+        text.push_str(&follow_markdown(&runs));
+        text.push_str(if fit { "\n**FIT TO DRIVE**\n" } else { "\n**NOT FIT TO DRIVE**:\n" });
+        for w in &why {
+            text.push_str(&format!("- {w}\n"));
+        }
+        write(&out.join(format!("{tag}_fitness.md")), &text)?;
+        if fit {
+            println!(
+                "fkd-eval: FIT TO DRIVE: {} runs within {h} m and {} rad/s steering HF",
+                runs.len(),
+                a.fit_steer_hf
+            );
+        } else {
+            println!("fkd-eval: NOT FIT TO DRIVE ({} problems, {}/{tag}_fitness.md):", why.len(), out.display());
+            for w in &why {
+                println!("  {w}");
+            }
+            std::process::exit(3);
+        }
+    }
     Ok(())
 }
 
