@@ -46,6 +46,9 @@ pub struct FollowConfig {
     pub w_speed: f64,
     pub w_dv: f64,
     pub w_domega: f64,
+    /// Weight on curvature changes between steps (and from ξ's) [m]: the steering the servo sees, whatever
+    /// the speed (an ω change at low speed is a large steering change).
+    pub w_dkappa: f64,
     pub w_reg: f64,
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
@@ -195,6 +198,7 @@ impl OptimizerConfig {
             ("optimizer.follow.w_speed", f.w_speed),
             ("optimizer.follow.w_dv", f.w_dv),
             ("optimizer.follow.w_domega", f.w_domega),
+            ("optimizer.follow.w_dkappa", f.w_dkappa),
             ("optimizer.follow.localizer_back_m", f.localizer_back_m),
             ("optimizer.connect.alpha", c.alpha),
             ("optimizer.connect.w_heading", c.w_heading),

@@ -7,7 +7,7 @@
 //!
 //! ```text
 //! min_u Σᵢ w_pos² ‖(x*ᵢ, y*ᵢ) − (x̂ᵢ, ŷᵢ)‖² + w_head² (θ*ᵢ − θ̂ᵢ)² + w_speed² (v*ᵢ − v̂xᵢ)²
-//!         + w_dv² (vᵢ − vᵢ₋₁)² + w_dω² (ωᵢ − ωᵢ₋₁)² + w_reg² ‖(pᵢ, qᵢ)‖²
+//!         + w_dv² (vᵢ − vᵢ₋₁)² + w_dω² (ωᵢ − ωᵢ₋₁)² + w_dκ² (κᵢ − κᵢ₋₁)² + w_reg² ‖(pᵢ, qᵢ)‖²
 //! ```
 //!
 //! over the reparametrized controls (see [`crate::nls`]; `v ∈ (v_min, v_max)`, `|ω| < |v| tan δ_max / L`).
@@ -29,8 +29,11 @@ use crate::config::{FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
 use crate::nls::{shift_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 
+/// Curvature of a control or state is ω / max(|v|, this) [m/s] (the executor's `min_speed_for_steer_mps`).
+const KAPPA_MIN_SPEED: f64 = 0.3;
+
 /// Residual rows per step of the following objective.
-const ROWS: usize = 8;
+const ROWS: usize = 9;
 
 /// One reference state: where the car should be after step `i`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -98,6 +101,7 @@ impl Objective for FollowObjective<'_> {
         let c = self.cfg;
         let k = controls.len() - params.len() / 2;
         let (mut vp, mut wp) = (self.v0, self.w0);
+        let mut kp = self.w0 / self.v0.abs().max(KAPPA_MIN_SPEED);
         for (i, ((s, r), u)) in states.iter().zip(self.reference).zip(controls).enumerate() {
             let o = &mut out[ROWS * i..ROWS * (i + 1)];
             o[0] = c.w_position * (r.x - s.x);
@@ -109,6 +113,9 @@ impl Objective for FollowObjective<'_> {
             let (p, q) = if i >= k { (params[2 * (i - k)], params[2 * (i - k) + 1]) } else { (0.0, 0.0) };
             o[6] = c.w_reg * p;
             o[7] = c.w_reg * q;
+            let kappa = u.omega / u.v.abs().max(KAPPA_MIN_SPEED);
+            o[8] = c.w_dkappa * (kappa - kp);
+            kp = kappa;
             vp = u.v;
             wp = u.omega;
         }

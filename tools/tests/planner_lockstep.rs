@@ -185,13 +185,18 @@ fn with_a_long_latency_the_committed_controls_keep_the_optimizer_from_weaving() 
     // The bicycle optimizer on the figure 8 at 2 m/s with a 60 ms sensor latency (issue 13's car has it): with
     // the 20 ms solve each plan reaches the executor 80 ms after its origin. Optimizing those first steps as if
     // they were free puts the corrections where they are never executed; measured (deterministic lockstep,
-    // seed 1): Hausdorff 0.045 m with the committed controls, 0.313 m without (the car weaves).
+    // seed 1) without the curvature smoothness (w_dkappa = 0, to see the committed controls alone): Hausdorff
+    // 0.045 m with the committed controls, 0.313 m without (the car weaves). With the default w_dkappa = 0.1 the
+    // run without them is damped to 0.080 m; with them it stays 0.045 m.
     let path = figure8();
     let mut h = Vec::new();
     for enabled in [true, false] {
         let mut cfg = ConfigFile::builtin();
         cfg.apply_str(
-            &format!("[sim]\nsensor_latency_s = 0.06\n[optimizer.commit]\nenabled = {enabled}\n"),
+            &format!(
+                "[sim]\nsensor_latency_s = 0.06\n[optimizer.commit]\nenabled = {enabled}\n\
+                 [optimizer.follow]\nw_dkappa = 0.0\n"
+            ),
             "test.toml",
         )
         .unwrap();
