@@ -296,7 +296,7 @@ pub struct PlannerDriver {
     commit_cfg: CommitConfig,
     commitment: Commitment,
     committed: Vec<Control>,
-    /// The latency charged to the last solve (the arrival estimate with measured latency).
+    /// The latency charged to the last solve (`latency_s` before the first): the plan's expected arrival.
     last_charged_ns: u64,
 }
 
@@ -390,10 +390,9 @@ impl PlannerDriver {
             }
         };
         if self.commit_cfg.enabled {
-            let arrive = t + match self.cfg.latency {
-                LatencyMode::Fixed => s_to_ns(self.cfg.latency_s),
-                LatencyMode::Measured => self.last_charged_ns,
-            };
+            // Fixed latency charges `latency_s` every solve (and `last_charged_ns` starts there); measured latency
+            // expects the last solve's.
+            let arrive = t + self.last_charged_ns;
             self.commitment.committed(t0, arrive, self.commit_cfg.max_steps, &mut self.committed);
             self.planner.commit(&self.committed);
             self.stats.committed_steps += self.committed.len() as u64;
