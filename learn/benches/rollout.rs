@@ -81,8 +81,8 @@ fn main() {
     let mut reference = MlpFkd::new(w, TAU_S).unwrap();
     let mut c = case();
     let mut c2 = case();
-    ort.rollout(&c.histories, &c.controls, STEPS, &mut c.out).unwrap();
-    reference.rollout(&c2.histories, &c2.controls, STEPS, &mut c2.out).unwrap();
+    ort.rollout(&c.histories, &[[Control::default(); HISTORY]], &c.controls, STEPS, &mut c.out).unwrap();
+    reference.rollout(&c2.histories, &[[Control::default(); HISTORY]], &c2.controls, STEPS, &mut c2.out).unwrap();
     let worst = c.out.iter().zip(&c2.out).map(|(a, b)| (a.x - b.x).abs().max((a.y - b.y).abs())).fold(0.0, f64::max);
     assert!(worst < 1e-3, "ort and the reference disagree by {worst} m");
 
@@ -96,7 +96,7 @@ fn main() {
     );
     println!("{:<50} {:>10} {:>10} {:>10} {:>8}", "[µs]", "median", "p99", "mean", "iters");
     let s_ort = measure(secs, || {
-        ort.rollout(&c.histories, &c.controls, STEPS, &mut c.out).unwrap();
+        ort.rollout(&c.histories, &[[Control::default(); HISTORY]], &c.controls, STEPS, &mut c.out).unwrap();
         black_box(&c.out);
     });
     row("OnnxFkd::rollout (ort)", &s_ort);
@@ -106,7 +106,7 @@ fn main() {
     });
     row("  one call, batch 41 (forward_rows)", &s_call);
     let s_ref = measure(secs, || {
-        reference.rollout(&c2.histories, &c2.controls, STEPS, &mut c2.out).unwrap();
+        reference.rollout(&c2.histories, &[[Control::default(); HISTORY]], &c2.controls, STEPS, &mut c2.out).unwrap();
         black_box(&c2.out);
     });
     row("MlpFkd::rollout (MlpWeights::forward, baseline)", &s_ref);
@@ -121,14 +121,14 @@ fn main() {
     let mut g = crit.benchmark_group("rollout_41x20");
     g.bench_function("ort", |b| {
         b.iter(|| {
-            ort.rollout(&c.histories, &c.controls, STEPS, &mut c.out).unwrap();
+            ort.rollout(&c.histories, &[[Control::default(); HISTORY]], &c.controls, STEPS, &mut c.out).unwrap();
             black_box(&c.out);
         })
     });
     g.sample_size(10);
     g.bench_function("mlp_forward_baseline", |b| {
         b.iter(|| {
-            reference.rollout(&c2.histories, &c2.controls, STEPS, &mut c2.out).unwrap();
+            reference.rollout(&c2.histories, &[[Control::default(); HISTORY]], &c2.controls, STEPS, &mut c2.out).unwrap();
             black_box(&c2.out);
         })
     });

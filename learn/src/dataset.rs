@@ -11,9 +11,10 @@
 //! not running). A trajectory starts at the first valid estimate that has an actuation in force.
 //!
 //! **Windows** (the paper's): a start index `a` with the 10 states `a-9 ..= a` as the history (newest at
-//! `t_a`), then for each of the 6 half-second chunks `c` the 10 controls `a+10c .. a+10c+10` and the 10 true
-//! states `a+10c+1 ..= a+10c+10`. So `t_a` runs from `t_0 + 9 tau` (a full history: t_model = 10 steps) to
-//! `t_f - 60 tau` (t_pred = 3 s of truth after it), every `stride` steps.
+//! `t_a`) and the 10 controls `a-10 .. a` executed over it (the past controls of FKD layout v2), then for
+//! each of the 6 half-second chunks `c` the 10 controls `a+10c .. a+10c+10` and the 10 true states
+//! `a+10c+1 ..= a+10c+10`. So `t_a` runs from `t_0 + 10 tau` (a full history and the control that led into
+//! it) to `t_f - 60 tau` (t_pred = 3 s of truth after it), every `stride` steps.
 //!
 //! **Split** by trajectory, never by window: trajectories longer than `segment_s` are cut into pieces of
 //! `segment_s` first (a remainder too short for a window joins the piece before it), then the pieces are
@@ -33,8 +34,9 @@ use crate::model::{CHUNK, HISTORY};
 pub const CHUNKS: usize = 6;
 /// Predicted steps per window.
 pub const HORIZON: usize = CHUNKS * CHUNK;
-/// States a trajectory needs for one window: the history and the horizon after it.
-pub const WINDOW_STATES: usize = HISTORY + HORIZON;
+/// States a trajectory needs for one window: the history, the step before it (its past controls start
+/// there) and the horizon after it.
+pub const WINDOW_STATES: usize = HISTORY + 1 + HORIZON;
 
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct DatasetConfig {
@@ -97,6 +99,9 @@ pub struct Trajectory {
 pub struct Window {
     /// The past 10 states, oldest first; `history[9]` is the state at `t_a`.
     pub history: [State; HISTORY],
+    /// The controls executed over the 10 steps before `t_a`, oldest first (`past[9]` drove the car from
+    /// `history[8]` to `history[9]`).
+    pub past: [Control; HISTORY],
     /// The controls of the 60 steps after `t_a` (chunk `c` = `controls[10c..10c+10]`).
     pub controls: [Control; HORIZON],
     /// The true states at `t_a + (i + 1) tau`.
@@ -126,15 +131,16 @@ impl Trajectory {
     pub fn window_starts(&self, stride: usize) -> impl Iterator<Item = usize> {
         let n = self.states.len();
         let last = if n >= WINDOW_STATES { n - HORIZON - 1 } else { 0 };
-        let first = HISTORY - 1;
+        let first = HISTORY;
         (first..=last).step_by(stride.max(1)).filter(move |_| n >= WINDOW_STATES)
     }
 
     /// The window starting at index `a` (see [`Trajectory::window_starts`]).
     pub fn window(&self, a: usize) -> Window {
-        assert!(a + 1 >= HISTORY && a + HORIZON < self.states.len(), "window start {a} out of range");
+        assert!(a >= HISTORY && a + HORIZON < self.states.len(), "window start {a} out of range");
         Window {
             history: std::array::from_fn(|i| self.states[a + 1 + i - HISTORY]),
+            past: std::array::from_fn(|i| self.controls[a + i - HISTORY]),
             controls: std::array::from_fn(|i| self.controls[a + i]),
             future: std::array::from_fn(|i| self.states[a + 1 + i]),
         }
@@ -525,14 +531,18 @@ mod tests {
         }
         assert!(a.controls.iter().any(|c| *c == Control::default()), "braking periods count as (0, 0)");
 
-        // Windows: every start from index 9 to len - 61.
+        // Windows: every start from index 10 to len - 61.
         let starts: Vec<usize> = a.window_starts(1).collect();
-        assert_eq!(starts, (9..=120 - 61).collect::<Vec<_>>());
-        assert_eq!(a.window_starts(7).collect::<Vec<_>>(), (9..=59).step_by(7).collect::<Vec<_>>());
+        assert_eq!(starts, (10..=120 - 61).collect::<Vec<_>>());
+        assert_eq!(a.window_starts(7).collect::<Vec<_>>(), (10..=59).step_by(7).collect::<Vec<_>>());
         let w = a.window(20);
         let t_of = |k: usize| (a.t0_ns + k as u64 * 50 * MS - T0) as f64 * 1e-9;
         for i in 0..HISTORY {
             assert!(close(&w.history[i], &truth(t_of(11 + i))), "history {i}");
+        }
+        for i in 0..HISTORY {
+            let c = expected_control(a.t0_ns + (10 + i) as u64 * 50 * MS - T0);
+            assert_eq!(w.past[i], c, "past control {i}: the one in force over [t_{}, t_{})", 10 + i, 11 + i);
         }
         for i in 0..HORIZON {
             assert!(close(&w.future[i], &truth(t_of(21 + i))), "future {i}");
@@ -591,7 +601,7 @@ mod tests {
         let (tx, vx) = (xs(&d.train), xs(&d.val));
         assert!(tx.iter().all(|x| !vx.contains(x)), "a trajectory in both sets");
         assert_eq!(tx.len() + vx.len(), 4000 + 100 + 80);
-        let n_windows: usize = d.train.iter().chain(&d.val).map(|t| t.len() - 69).sum();
+        let n_windows: usize = d.train.iter().chain(&d.val).map(|t| t.len() - 70).sum();
         assert_eq!(d.counts.train_windows + d.counts.val_windows, n_windows);
         for i in 0..d.train_windows.len() {
             let w = d.train_window(i);

@@ -49,6 +49,7 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
         models.iter().map(|_| (0..4).map(|_| (vec![vec![]; 4], vec![vec![]; 4])).collect()).collect();
     let mut counts = [0usize; 4];
     let mut histories: Vec<[State; HISTORY]> = Vec::with_capacity(batch);
+    let mut pasts: Vec<[Control; HISTORY]> = Vec::with_capacity(batch);
     let mut controls: Vec<Control> = Vec::with_capacity(batch * HORIZON);
     let mut truth: Vec<State> = Vec::with_capacity(batch * HORIZON);
     let mut bands: Vec<usize> = Vec::with_capacity(batch);
@@ -57,12 +58,14 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
     while start < nw {
         let end = (start + batch).min(nw);
         histories.clear();
+        pasts.clear();
         controls.clear();
         truth.clear();
         bands.clear();
         for i in start..end {
             let w = ds.val_window(i);
             histories.push(w.history);
+            pasts.push(w.past);
             controls.extend_from_slice(&w.controls);
             truth.extend_from_slice(&w.future);
             let b = speed_band(w.speed());
@@ -72,7 +75,7 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
         }
         let out = &mut out[..controls.len()];
         for (m, model) in models.iter_mut().enumerate() {
-            model.rollout(&histories, &controls, HORIZON, out)?;
+            model.rollout(&histories, &pasts, &controls, HORIZON, out)?;
             for (k, &b) in bands.iter().enumerate() {
                 for (h, &i) in steps.iter().enumerate() {
                     let (p, q) = (&out[k * HORIZON + i], &truth[k * HORIZON + i]);
@@ -161,7 +164,7 @@ mod tests {
             let mut states = vec![State { vx: controls[0].v, ..Default::default() }];
             let mut out = vec![State::default(); n - 1];
             let h = [states[0]; HISTORY];
-            bicycle.rollout(&[h], &controls[..n - 1], n - 1, &mut out).unwrap();
+            bicycle.rollout(&[h], &[[Control::default(); HISTORY]], &controls[..n - 1], n - 1, &mut out).unwrap();
             states.extend(out);
             trajectories.push(Trajectory { source: format!("t{t}"), t0_ns: 0, states, controls });
         }

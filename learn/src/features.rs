@@ -1,8 +1,11 @@
 //! The tensor layout of the models (the ONNX contract), in one place.
 //!
-//! FKD: input `[B, 80]` = the past 10 states (oldest first, newest last; each `x, y, theta, vx, vy, omega`)
-//! in the frame of the newest past state, then the next 10 controls (each `v, omega`); output `[B, 60]` = the
-//! next 10 states in that same frame. IKD: input `[B, 120]` = the past 10 states then the desired next 10
+//! FKD, layout v1: input `[B, 80]` = the past 10 states (oldest first, newest last; each `x, y, theta, vx,
+//! vy, omega`) in the frame of the newest past state, then the next 10 controls (each `v, omega`); output
+//! `[B, 60]` = the next 10 states in that same frame. Layout v2 ([`FkdLayout::V2`]): the same 80 floats, then
+//! the 10 past controls `u(t0 - 10 tau) .. u(t0 - tau)` (oldest first: the controls in force over the
+//! history's steps, the last one drove the car into the newest past state), `[B, 100]`, so the model sees
+//! what the actuators were told (a lagging servo's target, an ESC's ramp) and not only what the car did. IKD: input `[B, 120]` = the past 10 states then the desired next 10
 //! states, both in the frame of the newest past state; output `[B, 20]` = the next 10 controls.
 //! Values are f32; normalization lives inside the exported graph, so these are raw SI values.
 
@@ -11,10 +14,80 @@ use fkd_common::{Control, State};
 use crate::frame::{to_local, to_world};
 use crate::model::{CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
 
+/// Floats of an FKD input row of layout v1 (and the first floats of a v2 row).
 pub const FKD_IN: usize = HISTORY * STATE_DIM + CHUNK * CONTROL_DIM;
+/// Floats of an FKD input row of layout v2: v1's, then the past controls.
+pub const FKD_IN_V2: usize = FKD_IN + HISTORY * CONTROL_DIM;
 pub const FKD_OUT: usize = CHUNK * STATE_DIM;
 pub const IKD_IN: usize = HISTORY * STATE_DIM + CHUNK * STATE_DIM;
 pub const IKD_OUT: usize = CHUNK * CONTROL_DIM;
+
+/// The FKD input layouts (docs/onnx.md): which floats a row holds, and the `layout` metadata that says so.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FkdLayout {
+    /// Past states and next controls (the paper's).
+    V1,
+    /// Past states, next controls, then past controls.
+    V2,
+}
+
+impl FkdLayout {
+    /// Floats of an input row.
+    pub const fn inputs(self) -> usize {
+        match self {
+            FkdLayout::V1 => FKD_IN,
+            FkdLayout::V2 => FKD_IN_V2,
+        }
+    }
+    /// The layout with `inputs` floats per row, if any.
+    pub fn from_inputs(inputs: usize) -> Option<Self> {
+        [FkdLayout::V1, FkdLayout::V2].into_iter().find(|l| l.inputs() == inputs)
+    }
+    /// The `layout` metadata value of a model file.
+    pub const fn metadata(self) -> &'static str {
+        match self {
+            FkdLayout::V1 => "optim-fkd/fkd-v1",
+            FkdLayout::V2 => "optim-fkd/fkd-v2",
+        }
+    }
+    /// What a row holds, in words.
+    pub const fn describe(self) -> &'static str {
+        match self {
+            FkdLayout::V1 => "10 past states then 10 controls",
+            FkdLayout::V2 => "10 past states, 10 controls, then the 10 past controls",
+        }
+    }
+    pub const fn past_controls(self) -> bool {
+        matches!(self, FkdLayout::V2)
+    }
+}
+
+impl std::str::FromStr for FkdLayout {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "v1" => Ok(FkdLayout::V1),
+            "v2" => Ok(FkdLayout::V2),
+            _ => Err(format!("FKD layout `{s}`: expected v1 (past states, next controls) or v2 (also past controls)")),
+        }
+    }
+}
+
+/// Writes controls as `v, omega` pairs.
+pub fn put_controls(controls: &[Control], out: &mut [f32]) {
+    assert_eq!(out.len(), controls.len() * CONTROL_DIM, "put_controls: {} controls, {} floats", controls.len(), out.len());
+    for (o, c) in out.chunks_exact_mut(CONTROL_DIM).zip(controls) {
+        o[0] = c.v as f32;
+        o[1] = c.omega as f32;
+    }
+}
+
+/// The past controls as far as the states tell them, for where the executed ones are not known: each step's
+/// control taken as the twist it ended in (`v = vx, omega = omega` of the state after it).
+pub fn implied_past_controls(history: &[State; HISTORY]) -> [Control; HISTORY] {
+    std::array::from_fn(|j| Control { v: history[j].vx, omega: history[j].omega })
+}
 
 fn put_state(out: &mut [f32], s: &State) {
     for (o, v) in out.iter_mut().zip(s.to_array()) {
@@ -31,19 +104,20 @@ fn put_history(history: &[State; HISTORY], out: &mut [f32]) -> State {
     origin
 }
 
-/// FKD input row; returns the origin (newest past state) to turn the output back into the world.
-pub fn fkd_input(history: &[State; HISTORY], controls: &[Control], out: &mut [f32]) -> State {
+/// FKD input row of layout v1 (`out` of [`FKD_IN`] floats) or v2 (`out` of [`FKD_IN_V2`]: `past` then goes
+/// after them); returns the origin (newest past state) to turn the output back into the world.
+pub fn fkd_input(history: &[State; HISTORY], past: &[Control; HISTORY], controls: &[Control], out: &mut [f32]) -> State {
     assert!(
-        controls.len() == CHUNK && out.len() == FKD_IN,
+        controls.len() == CHUNK && (out.len() == FKD_IN || out.len() == FKD_IN_V2),
         "fkd_input: {} controls, {} floats",
         controls.len(),
         out.len()
     );
     let origin = put_history(history, out);
     let base = HISTORY * STATE_DIM;
-    for (i, c) in controls.iter().enumerate() {
-        out[base + i * CONTROL_DIM] = c.v as f32;
-        out[base + i * CONTROL_DIM + 1] = c.omega as f32;
+    put_controls(controls, &mut out[base..FKD_IN]);
+    if out.len() == FKD_IN_V2 {
+        put_controls(past, &mut out[FKD_IN..]);
     }
     origin
 }
@@ -96,8 +170,16 @@ mod tests {
             *s = State { x: 10.0 + i as f64 * 0.1, y: 5.0, theta: 0.0, vx: 2.0, vy: 0.0, omega: 0.0 };
         }
         let c = [Control { v: 2.0, omega: 0.1 }; CHUNK];
+        let past: [Control; HISTORY] = std::array::from_fn(|j| Control { v: j as f64, omega: -0.5 });
         let mut row = [0f32; FKD_IN];
-        let o = fkd_input(&h, &c, &mut row);
+        let o = fkd_input(&h, &past, &c, &mut row);
+        let mut row2 = [0f32; FKD_IN_V2];
+        assert_eq!(fkd_input(&h, &past, &c, &mut row2), o);
+        assert_eq!(&row2[..FKD_IN], &row[..], "a v2 row starts with the v1 row");
+        assert_eq!(&row2[FKD_IN..FKD_IN + 2], &[0.0, -0.5], "oldest past control first");
+        assert_eq!(&row2[FKD_IN_V2 - 2..], &[9.0, -0.5]);
+        assert_eq!(FkdLayout::from_inputs(100), Some(FkdLayout::V2));
+        assert_eq!(FkdLayout::from_inputs(81), None);
         assert_eq!(o, h[9]);
         assert_eq!(&row[54..60], &[0.0, 0.0, 0.0, 2.0, 0.0, 0.0], "newest past state is the origin");
         assert!((row[0] + 0.9).abs() < 1e-6, "oldest is 0.9 m behind");

@@ -37,9 +37,14 @@ pub trait ForwardModel {
     /// out from `histories[b]` (or from `histories[0]` for every candidate when one history is given) and
     /// writes the `n` predicted states, world frame, to `out[b*n..(b+1)*n]`. Histories are the last
     /// [`HISTORY`] states at `tau`, oldest first, newest last; `controls[b*n + i]` applies over step `i`.
+    /// `past[b]` (or `past[0]` for all) are the controls executed over the history's steps, oldest first
+    /// (`past[b][HISTORY - 1]` drove the car into the newest state); a model that does not use them (the
+    /// paper's FKD layout v1, the bicycle) ignores them. Where they are not known, pass
+    /// [`crate::features::implied_past_controls`].
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
@@ -49,6 +54,7 @@ pub trait ForwardModel {
 /// Checks the shapes of a `rollout` call; returns the batch size.
 pub fn check_rollout_shapes(
     histories: &[[State; HISTORY]],
+    past: &[[Control; HISTORY]],
     controls: &[Control],
     n: usize,
     out: &[State],
@@ -64,6 +70,9 @@ pub fn check_rollout_shapes(
     if histories.len() != 1 && histories.len() != batch {
         return Err(ModelError::Shape { what: "histories", got: histories.len(), expected: format!("1 or {batch}") });
     }
+    if past.len() != 1 && past.len() != batch {
+        return Err(ModelError::Shape { what: "past controls", got: past.len(), expected: format!("1 or {batch}") });
+    }
     if out.len() != controls.len() {
         return Err(ModelError::Shape { what: "out", got: out.len(), expected: format!("{}", controls.len()) });
     }
@@ -73,6 +82,11 @@ pub fn check_rollout_shapes(
 /// Candidate `b`'s history: its own, or the one shared by all candidates.
 pub fn history_of(histories: &[[State; HISTORY]], b: usize) -> &[State; HISTORY] {
     &histories[if histories.len() == 1 { 0 } else { b }]
+}
+
+/// Candidate `b`'s past controls: its own, or the ones shared by all candidates.
+pub fn past_of(past: &[[Control; HISTORY]], b: usize) -> &[Control; HISTORY] {
+    &past[if past.len() == 1 { 0 } else { b }]
 }
 
 /// The kinematic bicycle: the car does exactly the commanded `(v, omega)`, within the steering limit
@@ -116,11 +130,12 @@ impl ForwardModel for KinematicBicycle {
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
     ) -> Result<(), ModelError> {
-        let batch = check_rollout_shapes(histories, controls, n, out)?;
+        let batch = check_rollout_shapes(histories, past, controls, n, out)?;
         for b in 0..batch {
             let mut s = history_of(histories, b)[HISTORY - 1];
             for i in 0..n {
@@ -148,11 +163,12 @@ impl ForwardModel for ConstantVelocity {
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
     ) -> Result<(), ModelError> {
-        let batch = check_rollout_shapes(histories, controls, n, out)?;
+        let batch = check_rollout_shapes(histories, past, controls, n, out)?;
         for b in 0..batch {
             let s0 = history_of(histories, b)[HISTORY - 1];
             let mut s = s0;
@@ -176,6 +192,8 @@ impl ForwardModel for ConstantVelocity {
 mod tests {
     use super::*;
 
+    const NO_PAST: [Control; HISTORY] = [Control { v: 0.0, omega: 0.0 }; HISTORY];
+
     fn hist(s: State) -> [State; HISTORY] {
         [s; HISTORY]
     }
@@ -186,7 +204,7 @@ mod tests {
         let n = 126; // 6.3 s at 1 m/s on a 2 m radius: one full lap is 4 pi s
         let controls = vec![Control { v: 1.0, omega: 0.5 }; n];
         let mut out = vec![State::default(); n];
-        m.rollout(&[hist(State::default())], &controls, n, &mut out).unwrap();
+        m.rollout(&[hist(State::default())], &[NO_PAST], &controls, n, &mut out).unwrap();
         for s in &out {
             let r = s.x.hypot(s.y - 2.0);
             assert!((r - 2.0).abs() < 1e-9, "radius {r}");
@@ -199,7 +217,7 @@ mod tests {
         let mut m = KinematicBicycle::new(0.05, 0.324, 0.49);
         let controls = [Control { v: 1.0, omega: 10.0 }, Control { v: 2.0, omega: 0.0 }];
         let mut out = [State::default(); 2];
-        m.rollout(&[hist(State::default())], &controls, 1, &mut out).unwrap();
+        m.rollout(&[hist(State::default())], &[NO_PAST], &controls, 1, &mut out).unwrap();
         assert!((out[0].omega - m.kappa_max).abs() < 1e-12);
         assert!((out[1].x - 0.1).abs() < 1e-12 && out[1].y == 0.0);
     }
@@ -209,7 +227,7 @@ mod tests {
         let mut m = ConstantVelocity { tau_s: 0.05 };
         let s0 = State { vx: 2.0, ..Default::default() };
         let mut out = [State::default(); 20];
-        m.rollout(&[hist(s0)], &[Control { v: 0.0, omega: 3.0 }; 20], 20, &mut out).unwrap();
+        m.rollout(&[hist(s0)], &[NO_PAST], &[Control { v: 0.0, omega: 3.0 }; 20], 20, &mut out).unwrap();
         assert!((out[19].x - 2.0).abs() < 1e-9 && out[19].theta == 0.0);
     }
 
@@ -217,9 +235,11 @@ mod tests {
     fn shapes_are_checked_with_clear_errors() {
         let mut m = ConstantVelocity { tau_s: 0.05 };
         let mut out = [State::default(); 3];
-        let e = m.rollout(&[hist(State::default()); 2], &[Control::default(); 3], 3, &mut out).unwrap_err();
+        let e = m.rollout(&[hist(State::default()); 2], &[NO_PAST], &[Control::default(); 3], 3, &mut out).unwrap_err();
         assert!(e.to_string().contains("histories"), "{e}");
-        let e = m.rollout(&[hist(State::default())], &[Control::default(); 3], 2, &mut out).unwrap_err();
+        let e = m.rollout(&[hist(State::default())], &[NO_PAST], &[Control::default(); 3], 2, &mut out).unwrap_err();
         assert!(e.to_string().contains("multiple of n = 2"), "{e}");
+        let e = m.rollout(&[hist(State::default())], &[NO_PAST; 2], &[Control::default(); 3], 1, &mut out).unwrap_err();
+        assert!(e.to_string().contains("past controls"), "{e}");
     }
 }

@@ -487,7 +487,16 @@ pub fn export_trained(
     summary: &serde_json::Value,
 ) -> Result<(std::path::PathBuf, std::path::PathBuf), ExportError> {
     let out = (dir.join("fkd.onnx"), dir.join("ikd.onnx"));
-    let mut meta = crate::onnx_model::fkd_metadata();
+    // The layout follows from the network's input width (v1: 80, v2: 100 with the past controls).
+    let layout = crate::features::FkdLayout::from_inputs(fkd.inputs()).ok_or_else(|| {
+        ExportError::Weights(format!(
+            "the FKD network takes {} inputs: no FKD layout has that many (v1: {}, v2: {})",
+            fkd.inputs(),
+            crate::features::FKD_IN,
+            crate::features::FKD_IN_V2
+        ))
+    })?;
+    let mut meta = crate::onnx_model::fkd_metadata_for(layout);
     meta.extend(training_metadata(summary, "fkd"));
     write_onnx(&out.0, fkd, &meta)?;
     let mut meta = crate::onnx_model::ikd_metadata();

@@ -12,10 +12,12 @@
 //! The library is loaded once per process ([`runtime`]); every session shares its environment and runs with
 //! one intra-op thread (two threads on two cores put the p99 latency in milliseconds).
 //!
-//! **The contract** a model file must meet (docs/onnx.md): one f32 input `[batch, 80]` ([`FKD_IN`]) and one
-//! f32 output `[batch, 60]` ([`FKD_OUT`]) for FKD (`[batch, 120]` → `[batch, 20]` for IKD) with a symbolic
+//! **The contract** a model file must meet (docs/onnx.md): one f32 input `[batch, 80]` ([`FKD_IN`], layout
+//! v1) or `[batch, 100]` ([`crate::features::FKD_IN_V2`], layout v2: also the past controls) and one f32
+//! output `[batch, 60]` ([`FKD_OUT`]) for FKD (`[batch, 120]` → `[batch, 20]` for IKD) with a symbolic
 //! batch dimension, the layout of [`crate::features`], normalization inside the graph, and the metadata
-//! `layout` = [`FKD_LAYOUT`] / [`IKD_LAYOUT`] and `tau_s` = 0.05 ([`TAU_S`]). Anything else is a
+//! `layout` = the [`FkdLayout`]'s (`optim-fkd/fkd-v1` = [`FKD_LAYOUT`] or `optim-fkd/fkd-v2`) / [`IKD_LAYOUT`]
+//! and `tau_s` = 0.05 ([`TAU_S`]). Anything else is a
 //! [`ModelError::Load`] that says what is wrong.
 
 use std::path::{Path, PathBuf};
@@ -28,13 +30,14 @@ use ort::session::{HasSelectedOutputs, OutputSelector, RunOptions, Session};
 use ort::value::{Tensor, TensorElementType, ValueType};
 use prost::Message;
 
-use crate::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use crate::features::{self, FkdLayout, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::MlpWeights;
-use crate::model::{check_rollout_shapes, history_of, ForwardModel, ModelError, CHUNK, HISTORY};
+use crate::model::{check_rollout_shapes, history_of, past_of, ForwardModel, ModelError, CHUNK, HISTORY};
 
-/// `layout` metadata of an FKD model: the tensor layout of [`crate::features`] (input `[B, 80]` = 10 past
-/// states then 10 controls, output `[B, 60]` = the next 10 states, all in the frame of the newest past state).
-pub const FKD_LAYOUT: &str = "optim-fkd/fkd-v1";
+/// `layout` metadata of an FKD model of layout v1: the tensor layout of [`crate::features`] (input `[B, 80]` =
+/// 10 past states then 10 controls, output `[B, 60]` = the next 10 states, all in the frame of the newest
+/// past state). Layout v2's is [`FkdLayout::V2`]`.metadata()`.
+pub const FKD_LAYOUT: &str = FkdLayout::V1.metadata();
 /// `layout` metadata of an IKD model (input `[B, 120]` = 10 past states then 10 desired states, output
 /// `[B, 20]` = 10 controls).
 pub const IKD_LAYOUT: &str = "optim-fkd/ikd-v1";
@@ -46,9 +49,15 @@ pub const ORT_VERSION: &str = "1.31.1";
 const SETUP_HINT: &str = "run `scripts/setup` (installs onnxruntime 1.31.1 into <repo>/.venv) or set ORT_DYLIB_PATH \
      to a libonnxruntime.so of version 1.31 or newer";
 
-/// The metadata an FKD model must carry, plus what describes the contract (write it with the export).
+/// The metadata an FKD model of layout v1 must carry, plus what describes the contract (write it with the
+/// export).
 pub fn fkd_metadata() -> Vec<(String, String)> {
-    contract_metadata(FKD_LAYOUT, "10 past states then 10 controls", "the next 10 states")
+    fkd_metadata_for(FkdLayout::V1)
+}
+
+/// The metadata an FKD model of `layout` must carry, plus what describes the contract.
+pub fn fkd_metadata_for(layout: FkdLayout) -> Vec<(String, String)> {
+    contract_metadata(layout.metadata(), layout.describe(), "the next 10 states")
 }
 
 /// The metadata an IKD model must carry, plus what describes the contract.
@@ -198,28 +207,27 @@ pub fn runtime_library() -> Option<PathBuf> {
 /// What a model file must be.
 struct Contract {
     what: &'static str,
-    layout: &'static str,
-    inputs: usize,
+    /// The layouts it may have: (`layout` metadata, input floats, what the input holds); the input width
+    /// picks the layout, and the metadata must name that one.
+    layouts: &'static [(&'static str, usize, &'static str)],
     outputs: usize,
-    describe_in: &'static str,
     describe_out: &'static str,
 }
 
 const FKD_CONTRACT: Contract = Contract {
     what: "FKD",
-    layout: FKD_LAYOUT,
-    inputs: FKD_IN,
+    layouts: &[
+        (FkdLayout::V1.metadata(), FkdLayout::V1.inputs(), FkdLayout::V1.describe()),
+        (FkdLayout::V2.metadata(), FkdLayout::V2.inputs(), FkdLayout::V2.describe()),
+    ],
     outputs: FKD_OUT,
-    describe_in: "10 past states and 10 controls",
     describe_out: "10 next states",
 };
 
 const IKD_CONTRACT: Contract = Contract {
     what: "IKD",
-    layout: IKD_LAYOUT,
-    inputs: IKD_IN,
+    layouts: &[(IKD_LAYOUT, IKD_IN, "10 past states and 10 desired states")],
     outputs: IKD_OUT,
-    describe_in: "10 past states and 10 desired states",
     describe_out: "10 controls",
 };
 
@@ -300,11 +308,13 @@ impl Runner {
 
         // Shapes, as the session sees them.
         let describe = |n: usize, d: &str| format!("[batch, {n}] ({d})");
-        let expected_in = describe(c.inputs, c.describe_in);
+        let expected_in: Vec<String> = c.layouts.iter().map(|(_, n, d)| describe(*n, d)).collect();
+        let expected_in = expected_in.join(" or ");
         let expected_out = describe(c.outputs, c.describe_out);
-        for (kind, outlets, width, expected) in [
-            ("input", session.inputs(), c.inputs, &expected_in),
-            ("output", session.outputs(), c.outputs, &expected_out),
+        let mut width_in = 0;
+        for (kind, outlets, widths, expected) in [
+            ("input", session.inputs(), c.layouts.iter().map(|l| l.1).collect::<Vec<_>>(), &expected_in),
+            ("output", session.outputs(), vec![c.outputs], &expected_out),
         ] {
             if outlets.len() != 1 {
                 let names: Vec<&str> = outlets.iter().map(|o| o.name()).collect();
@@ -323,12 +333,15 @@ impl Runner {
                 return Err(err(format!("wrong {kind} type: `{}` is {ty:?}, expected float32", o.name())));
             }
             let shown = fmt_shape(shape, dimension_symbols);
-            if shape.len() != 2 || shape[1] != width as i64 {
+            if shape.len() != 2 || !widths.iter().any(|&w| shape[1] == w as i64) {
                 return Err(err(format!(
                     "wrong {kind} shape: `{}` is {shown}, the {} contract is {expected}",
                     o.name(),
                     c.what
                 )));
+            }
+            if kind == "input" {
+                width_in = shape[1] as usize;
             }
             if shape[0] >= 0 {
                 return Err(err(format!(
@@ -349,18 +362,28 @@ impl Runner {
         metadata.sort();
         drop(md);
         let get = |k: &str| metadata.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str());
+        let (layout, _, _) = *c.layouts.iter().find(|l| l.1 == width_in).expect("the input width was checked");
         match get("layout") {
             None => {
                 return Err(err(format!(
-                    "missing metadata: key `layout` is not in the model (expected \"{}\" for {})",
-                    c.layout, c.what
+                    "missing metadata: key `layout` is not in the model (expected \"{layout}\" for {} with \
+                     [batch, {width_in}] inputs)",
+                    c.what
                 )))
             }
-            Some(l) if l != c.layout => {
-                return Err(err(format!(
-                    "wrong metadata: `layout` is \"{l}\", expected \"{}\": the model was not made for the {} contract",
-                    c.layout, c.what
-                )))
+            Some(l) if l != layout => {
+                let other = c.layouts.iter().find(|o| o.0 == l);
+                return Err(err(match other {
+                    Some((_, n, _)) => format!(
+                        "wrong metadata: `layout` is \"{l}\", whose input is [batch, {n}], but the model's input is \
+                         [batch, {width_in}] (layout \"{layout}\"): the file contradicts itself"
+                    ),
+                    None => format!(
+                        "wrong metadata: `layout` is \"{l}\", expected \"{layout}\": the model was not made for the {} \
+                         contract",
+                        c.what
+                    ),
+                }));
             }
             Some(_) => {}
         }
@@ -382,7 +405,7 @@ impl Runner {
         Ok(Runner {
             session,
             output_name,
-            inputs: c.inputs,
+            inputs: width_in,
             outputs: c.outputs,
             io: Vec::new(),
             path: path.to_path_buf(),
@@ -442,30 +465,39 @@ impl Runner {
 // The recurrence shared by every chunked FKD
 
 /// The chunked recurrence of an FKD rollout, with its scratch kept between calls: `ceil(n / 10)` model calls,
-/// each one batch of every candidate; the first call sees the given history, each later call the 10 states
-/// the previous call predicted; the controls of the last chunk are padded with the last control.
-#[derive(Default)]
+/// each one batch of every candidate; the first call sees the given history (and past controls), each later
+/// call the 10 states the previous call predicted (and the 10 controls it was given); the controls of the last
+/// chunk are padded with the last control.
 struct Recurrence {
+    layout: FkdLayout,
     hist: Vec<[State; HISTORY]>,
+    past: Vec<[Control; HISTORY]>,
     origins: Vec<State>,
 }
 
 const _: () = assert!(HISTORY == CHUNK, "the recurrence feeds one chunk of predictions back as the next history");
 
 impl Recurrence {
-    fn start(&mut self, histories: &[[State; HISTORY]], batch: usize) {
+    fn new(layout: FkdLayout) -> Self {
+        Recurrence { layout, hist: Vec::new(), past: Vec::new(), origins: Vec::new() }
+    }
+
+    fn start(&mut self, histories: &[[State; HISTORY]], past: &[[Control; HISTORY]], batch: usize) {
         self.hist.clear();
         self.hist.extend((0..batch).map(|b| *history_of(histories, b)));
+        self.past.clear();
+        self.past.extend((0..batch).map(|b| *past_of(past, b)));
         self.origins.clear();
         self.origins.resize(batch, State::default());
     }
 
-    /// The input rows of chunk `k`.
+    /// The input rows of chunk `k`; chunk `k`'s controls become the next chunk's past controls.
     fn fill(&mut self, controls: &[Control], n: usize, k: usize, rows: &mut [f32]) {
-        for (b, row) in rows.chunks_exact_mut(FKD_IN).enumerate() {
+        for (b, row) in rows.chunks_exact_mut(self.layout.inputs()).enumerate() {
             let mine = &controls[b * n..(b + 1) * n];
             let chunk: [Control; CHUNK] = std::array::from_fn(|i| mine[(k * CHUNK + i).min(n - 1)]);
-            self.origins[b] = features::fkd_input(&self.hist[b], &chunk, row);
+            self.origins[b] = features::fkd_input(&self.hist[b], &self.past[b], &chunk, row);
+            self.past[b] = chunk;
         }
     }
 
@@ -507,7 +539,13 @@ impl OnnxFkd {
         let path = path.as_ref();
         let runner = Runner::load(path, &FKD_CONTRACT)?;
         let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
-        Ok(OnnxFkd { runner, rec: Recurrence::default(), name: format!("FKD {file}") })
+        let layout = FkdLayout::from_inputs(runner.inputs).expect("the contract admits only the FKD layouts");
+        Ok(OnnxFkd { runner, rec: Recurrence::new(layout), name: format!("FKD {file}") })
+    }
+
+    /// The model's input layout (v2: it takes the past controls).
+    pub fn layout(&self) -> FkdLayout {
+        self.rec.layout
     }
 
     /// The model's metadata (`metadata_props`), sorted by key.
@@ -524,7 +562,7 @@ impl OnnxFkd {
         &self.runner.library
     }
 
-    /// Raw rows through the network: `rows` is `[batch, 80]` row-major in the model's frame (see
+    /// Raw rows through the network: `rows` is `[batch, 80]` (v1; `[batch, 100]` for v2) row-major in the model's frame (see
     /// [`crate::features`]); returns `[batch, 60]`.
     pub fn forward_rows(&mut self, rows: &[f32]) -> Result<&[f32], ModelError> {
         self.runner.forward_rows(rows)
@@ -543,12 +581,13 @@ impl ForwardModel for OnnxFkd {
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
     ) -> Result<(), ModelError> {
-        let batch = check_rollout_shapes(histories, controls, n, out)?;
-        self.rec.start(histories, batch);
+        let batch = check_rollout_shapes(histories, past, controls, n, out)?;
+        self.rec.start(histories, past, batch);
         for k in 0..n.div_ceil(CHUNK) {
             let rec = &mut self.rec;
             let rows = self.runner.run(batch, |inp| rec.fill(controls, n, k, inp))?;
@@ -569,20 +608,22 @@ pub struct MlpFkd {
 }
 
 impl MlpFkd {
-    /// `weights` must be `80 -> ... -> 60`.
+    /// `weights` must be `80 -> ... -> 60` (layout v1) or `100 -> ... -> 60` (v2).
     pub fn new(weights: MlpWeights, tau_s: f64) -> Result<Self, ModelError> {
         weights.validate().map_err(|reason| ModelError::Load { path: "<weights>".into(), reason })?;
-        if weights.inputs() != FKD_IN || weights.outputs() != FKD_OUT {
+        let layout = FkdLayout::from_inputs(weights.inputs());
+        let Some(layout) = layout.filter(|_| weights.outputs() == FKD_OUT) else {
             return Err(ModelError::Load {
                 path: "<weights>".into(),
                 reason: format!(
-                    "the MLP is {} -> {}, the FKD contract is {FKD_IN} -> {FKD_OUT}",
+                    "the MLP is {} -> {}, the FKD contract is {FKD_IN} (v1) or {} (v2) -> {FKD_OUT}",
                     weights.inputs(),
-                    weights.outputs()
+                    weights.outputs(),
+                    FkdLayout::V2.inputs()
                 ),
             });
-        }
-        Ok(MlpFkd { weights, tau_s, rec: Recurrence::default(), input: Vec::new(), output: Vec::new() })
+        };
+        Ok(MlpFkd { weights, tau_s, rec: Recurrence::new(layout), input: Vec::new(), output: Vec::new() })
     }
 }
 
@@ -598,17 +639,19 @@ impl ForwardModel for MlpFkd {
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
     ) -> Result<(), ModelError> {
-        let batch = check_rollout_shapes(histories, controls, n, out)?;
-        self.rec.start(histories, batch);
-        self.input.resize(batch * FKD_IN, 0.0);
+        let batch = check_rollout_shapes(histories, past, controls, n, out)?;
+        self.rec.start(histories, past, batch);
+        let width = self.rec.layout.inputs();
+        self.input.resize(batch * width, 0.0);
         self.output.resize(batch * FKD_OUT, 0.0);
         for k in 0..n.div_ceil(CHUNK) {
             self.rec.fill(controls, n, k, &mut self.input);
-            for (x, y) in self.input.chunks_exact(FKD_IN).zip(self.output.chunks_exact_mut(FKD_OUT)) {
+            for (x, y) in self.input.chunks_exact(width).zip(self.output.chunks_exact_mut(FKD_OUT)) {
                 y.copy_from_slice(&self.weights.forward(x));
             }
             self.rec.take(&self.output, n, k, out)?;

@@ -4,7 +4,9 @@
 //! Call 1 takes the true history, in the frame of its newest state (exactly [`features::fkd_input`]), and
 //! the first 10 controls. Every later call takes as its history the previous call's 10 *predicted* states,
 //! re-expressed in the frame of the newest of them ([`reframe`], the tensor version of what
-//! [`features::fkd_input`] does to a history, so gradients flow through it) and the next 10 controls.
+//! [`features::fkd_input`] does to a history, so gradients flow through it) and the next 10 controls. With
+//! layout v2 ([`TrainConfig::fkd_layout`]) call 1 also takes the window's past controls, and every later
+//! call the 10 controls of the call before it (what the executor sent over its predicted states).
 //!
 //! **The loss frame.** Each call predicts in its own frame; its prediction is carried back to the window's
 //! frame (the frame of the true newest history state, the frame of call 1) by composing the poses of the
@@ -38,7 +40,7 @@ use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
 use crate::dataset::{Dataset, DatasetConfig, DatasetCounts, Window, CHUNKS, HORIZON};
-use crate::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use crate::features::{self, FkdLayout, FKD_IN, FKD_IN_V2, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::{Dense, MlpWeights};
 use crate::model::{ForwardModel, KinematicBicycle, CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
 
@@ -68,6 +70,8 @@ pub struct TrainConfig {
     pub lr_final: f64,
     pub batch: usize,
     pub seed: u64,
+    /// The FKD's input layout: v1 (the paper's: past states, next controls) or v2 (also the past controls).
+    pub fkd_layout: FkdLayout,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -75,7 +79,17 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     fn default() -> Self {
-        Self { hidden: 256, layers: 6, epochs: 10, lr: 1e-3, lr_final: 1e-5, batch: 256, seed: 0, progress: false }
+        Self {
+            hidden: 256,
+            layers: 6,
+            epochs: 10,
+            lr: 1e-3,
+            lr_final: 1e-5,
+            batch: 256,
+            seed: 0,
+            fkd_layout: FkdLayout::V1,
+            progress: false,
+        }
     }
 }
 
@@ -246,6 +260,11 @@ impl Mlp {
     pub fn predict(&self, x: &Tensor) -> Result<Tensor> {
         self.denormalize_output(&self.forward_normalized(&self.normalize_input(x)?)?)
     }
+
+    /// Floats of an input row.
+    pub fn inputs(&self) -> usize {
+        self.in_mean.dims()[1]
+    }
 }
 
 /// The trainable parameters of an MLP and its normalization.
@@ -357,6 +376,8 @@ pub struct Rows {
     pub hist: Vec<f32>,
     /// `[n, 120]`: the 60 controls `(v, omega)`.
     pub controls: Vec<f32>,
+    /// `[n, 20]`: the 10 past controls (FKD layout v2).
+    pub past: Vec<f32>,
     /// `[n, 360]`: the 60 true future states in the window's frame.
     pub future: Vec<f32>,
     /// `[n, 120]`: `ikd_input(history, the first 10 future states)`.
@@ -367,9 +388,10 @@ pub struct Rows {
 
 impl Rows {
     pub fn push(&mut self, w: &Window) {
-        let mut fkd = [0f32; FKD_IN];
-        let origin = features::fkd_input(&w.history, &w.controls[..CHUNK], &mut fkd);
+        let mut fkd = [0f32; FKD_IN_V2];
+        let origin = features::fkd_input(&w.history, &w.past, &w.controls[..CHUNK], &mut fkd);
         self.hist.extend_from_slice(&fkd[..HISTORY * STATE_DIM]);
+        self.past.extend_from_slice(&fkd[FKD_IN..]);
         for c in &w.controls {
             self.controls.extend_from_slice(&[c.v as f32, c.omega as f32]);
         }
@@ -396,12 +418,16 @@ impl Rows {
     }
 }
 
-/// The first call's FKD inputs `[n, 80]` of a batch (history then the first 10 controls).
-fn fkd_first_inputs(r: &Rows) -> Vec<f32> {
-    let mut out = Vec::with_capacity(r.n * FKD_IN);
+/// The first call's FKD inputs `[n, 80]` (v1) or `[n, 100]` (v2) of a batch: history, the first 10
+/// controls, (v2:) the past controls.
+fn fkd_first_inputs(r: &Rows, layout: FkdLayout) -> Vec<f32> {
+    let mut out = Vec::with_capacity(r.n * layout.inputs());
     for i in 0..r.n {
         out.extend_from_slice(&r.hist[i * 60..(i + 1) * 60]);
         out.extend_from_slice(&r.controls[i * 120..i * 120 + 20]);
+        if layout.past_controls() {
+            out.extend_from_slice(&r.past[i * 20..(i + 1) * 20]);
+        }
     }
     out
 }
@@ -415,16 +441,21 @@ fn fkd_first_targets(r: &Rows) -> Vec<f32> {
     out
 }
 
-/// The recurrent open-loop rollout over 6 calls: `hist [B, 60]` (window frame), `controls [B, 120]` →
-/// the 60 predicted states `[B, 360]` in the window's frame.
-pub fn rollout(mlp: &Mlp, hist: &Tensor, controls: &Tensor) -> Result<Tensor> {
+/// The recurrent open-loop rollout over 6 calls: `hist [B, 60]` (window frame), `past [B, 20]` (used when
+/// the network takes layout v2's 100 inputs), `controls [B, 120]` → the 60 predicted states `[B, 360]` in the
+/// window's frame.
+pub fn rollout(mlp: &Mlp, hist: &Tensor, past: &Tensor, controls: &Tensor) -> Result<Tensor> {
     let b = hist.dim(0)?;
+    let with_past = mlp.inputs() == FKD_IN_V2;
     let mut h = hist.clone();
+    let mut p = past.clone();
     let mut pose: Option<Tensor> = None; // the frame of the current call, in the window's frame
     let mut outs = Vec::with_capacity(CHUNKS);
     for c in 0..CHUNKS {
         let u = controls.narrow(1, c * CHUNK * CONTROL_DIM, CHUNK * CONTROL_DIM)?;
-        let y = mlp.predict(&Tensor::cat(&[&h, &u], 1)?)?.reshape((b, CHUNK, STATE_DIM))?;
+        let x = if with_past { Tensor::cat(&[&h, &u, &p], 1)? } else { Tensor::cat(&[&h, &u], 1)? };
+        p = u;
+        let y = mlp.predict(&x)?.reshape((b, CHUNK, STATE_DIM))?;
         let y_win = match &pose {
             None => y.clone(),
             Some(p) => to_outer(p, &y)?,
@@ -591,7 +622,7 @@ impl Loss {
     fn batch(&self, mlp: &Mlp, r: &Rows, dev: &Device) -> Result<Tensor> {
         match self.kind {
             Kind::Fkd => {
-                let pred = rollout(mlp, &Rows::tensor(&r.hist, r.n, dev)?, &Rows::tensor(&r.controls, r.n, dev)?)?;
+                let pred = rows_rollout(mlp, r, dev)?;
                 scaled_mse(&pred, &Rows::tensor(&r.future, r.n, dev)?, &self.inv_scale)
             }
             Kind::Ikd => {
@@ -600,6 +631,11 @@ impl Loss {
             }
         }
     }
+}
+
+/// [`rollout`] of a batch's rows.
+fn rows_rollout(mlp: &Mlp, r: &Rows, dev: &Device) -> Result<Tensor> {
+    rollout(mlp, &Rows::tensor(&r.hist, r.n, dev)?, &Rows::tensor(&r.past, r.n, dev)?, &Rows::tensor(&r.controls, r.n, dev)?)
 }
 
 /// The validation windows, materialized once.
@@ -687,7 +723,7 @@ fn train_one(
     let last = epochs.last().expect("at least one epoch");
     let (inputs, outputs, loss_name) = match kind {
         Kind::Fkd => (
-            FKD_IN,
+            cfg.fkd_layout.inputs(),
             FKD_OUT,
             "recurrent over 6 calls (3 s): mean over the 60 predicted states of ((pred - true) / s_d)^2 in the \
              frame of the true newest history state; s_d per state component from the output normalization",
@@ -713,13 +749,13 @@ fn cosine_lr(cfg: &TrainConfig, i: usize, total: usize) -> f64 {
     cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())
 }
 
-/// Normalization of the FKD (first calls) and the IKD from the training windows.
-pub fn normalizations(ds: &Dataset) -> (Normalization, Normalization) {
+/// Normalization of the FKD (first calls, of `layout`) and the IKD from the training windows.
+pub fn normalizations(ds: &Dataset, layout: FkdLayout) -> (Normalization, Normalization) {
     let mut rows = Rows::default();
     for i in 0..ds.train_windows.len() {
         rows.push(&ds.train_window(i));
     }
-    let (fi_m, fi_s) = column_stats(&fkd_first_inputs(&rows), FKD_IN);
+    let (fi_m, fi_s) = column_stats(&fkd_first_inputs(&rows, layout), layout.inputs());
     let (fo_m, fo_s) = column_stats(&fkd_first_targets(&rows), FKD_OUT);
     let (ii_m, ii_s) = column_stats(&rows.ikd_in, IKD_IN);
     let (io_m, io_s) = column_stats(&rows.ikd_out, IKD_OUT);
@@ -740,7 +776,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         )));
     }
     let t_start = Instant::now();
-    let (fkd_norm, ikd_norm) = normalizations(ds);
+    let (fkd_norm, ikd_norm) = normalizations(ds, cfg.fkd_layout);
     let dev = Device::Cpu;
     let val = ValSet::new(ds, 1024);
 
@@ -748,7 +784,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     let fkd_loss = Loss { kind: Kind::Fkd, inv_scale: inv(fkd_loss_scale(&fkd_norm))? };
     let ikd_loss = Loss { kind: Kind::Ikd, inv_scale: inv(ikd_norm.out_std.clone())? };
 
-    let fkd_net = Trainable::new(FKD_IN, FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
+    let fkd_net = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
     let fkd_summary = train_one(Kind::Fkd, ds, &val, &fkd_net, &fkd_loss, cfg)?;
     let ikd_net = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
     let ikd_summary = train_one(Kind::Ikd, ds, &val, &ikd_net, &ikd_loss, cfg)?;
@@ -869,7 +905,7 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
     let mut bic_e: Vec<_> = (0..4).map(|_| empty()).collect();
     let mut w_i = 0;
     for r in &val.batches {
-        let pred = rollout(mlp, &Rows::tensor(&r.hist, r.n, &dev)?, &Rows::tensor(&r.controls, r.n, &dev)?)?
+        let pred = rows_rollout(mlp, r, &dev)?
             .flatten_all()?
             .to_vec1::<f32>()?;
         for b in 0..r.n {
@@ -902,7 +938,7 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
 fn bicycle_errors(m: &mut KinematicBicycle, w: &Window, truth: &[f32], tau: f64) -> WindowErrors {
     let mut out = [State::default(); HORIZON];
     let controls: Vec<Control> = w.controls.to_vec();
-    m.rollout(&[w.history], &controls, HORIZON, &mut out).expect("bicycle rollout shapes");
+    m.rollout(&[w.history], &[w.past], &controls, HORIZON, &mut out).expect("bicycle rollout shapes");
     let origin = w.history[HISTORY - 1];
     let mut pred = [0f32; HORIZON * STATE_DIM];
     for c in 0..CHUNKS {
@@ -941,7 +977,7 @@ mod tests {
         let mut worst = 0f32;
         for (b, h) in hs.iter().enumerate() {
             let mut row = [0f32; FKD_IN];
-            features::fkd_input(h, &[Control::default(); CHUNK], &mut row);
+            features::fkd_input(h, &[Control::default(); HISTORY], &[Control::default(); CHUNK], &mut row);
             for j in 0..HISTORY * STATE_DIM {
                 worst = worst.max((row[j] - got[b * 60 + j]).abs());
             }
@@ -982,7 +1018,7 @@ mod tests {
 
     /// Random weights of every layer (a fresh network's last layer is zero), exported and loaded back.
     fn random_net(rng: &mut impl Rng, norm: Normalization, hidden: usize, layers: usize, gain: f32) -> Trainable {
-        let mut w = Trainable::new(FKD_IN, FKD_OUT, hidden, layers, norm, 0).unwrap().export().unwrap();
+        let mut w = Trainable::new(norm.in_mean.len(), FKD_OUT, hidden, layers, norm, 0).unwrap().export().unwrap();
         for l in &mut w.layers {
             let b = gain * (3.0 / l.inputs as f32).sqrt();
             l.weight.iter_mut().for_each(|v| *v = rng.random_range(-b..b));
@@ -1028,8 +1064,14 @@ mod tests {
     /// next call's history.
     #[test]
     fn candle_rollout_equals_the_contract_rollout() {
+        for layout in [FkdLayout::V1, FkdLayout::V2] {
+            candle_rollout_equals_the_contract_rollout_of(layout);
+        }
+    }
+
+    fn candle_rollout_equals_the_contract_rollout_of(layout: FkdLayout) {
         let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-        let mut norm = random_norm(&mut rng, FKD_IN, FKD_OUT);
+        let mut norm = random_norm(&mut rng, layout.inputs(), FKD_OUT);
         // Outputs that look like a drive forward, so poses move between calls.
         for i in 0..CHUNK {
             norm.out_mean[i * 6] = 0.1 * (i + 1) as f32;
@@ -1037,13 +1079,15 @@ mod tests {
         }
         let net = random_net(&mut rng, norm, 64, 3, 0.5);
         let w = net.export().unwrap();
+        let control = |rng: &mut rand::rngs::StdRng| Control {
+            v: rng.random_range(0.0..4.0),
+            omega: rng.random_range(-1.0..1.0),
+        };
         let windows: Vec<Window> = (0..8)
             .map(|_| Window {
                 history: std::array::from_fn(|_| rand_state(&mut rng, 5.0)),
-                controls: std::array::from_fn(|_| Control {
-                    v: rng.random_range(0.0..4.0),
-                    omega: rng.random_range(-1.0..1.0),
-                }),
+                past: std::array::from_fn(|_| control(&mut rng)),
+                controls: std::array::from_fn(|_| control(&mut rng)),
                 future: [State::default(); HORIZON],
             })
             .collect();
@@ -1052,6 +1096,7 @@ mod tests {
         let got = rollout(
             &net.mlp().unwrap(),
             &Rows::tensor(&rows.hist, 8, &dev).unwrap(),
+            &Rows::tensor(&rows.past, 8, &dev).unwrap(),
             &Rows::tensor(&rows.controls, 8, &dev).unwrap(),
         )
         .unwrap()
@@ -1061,10 +1106,13 @@ mod tests {
         .unwrap();
         for (b, win) in windows.iter().enumerate() {
             let mut hist = win.history;
+            let mut past = win.past;
             let mut world = Vec::new();
             for c in 0..CHUNKS {
-                let mut x = [0f32; FKD_IN];
-                let origin = features::fkd_input(&hist, &win.controls[c * CHUNK..(c + 1) * CHUNK], &mut x);
+                let mut x = vec![0f32; layout.inputs()];
+                let chunk = &win.controls[c * CHUNK..(c + 1) * CHUNK];
+                let origin = features::fkd_input(&hist, &past, chunk, &mut x);
+                past.copy_from_slice(chunk);
                 let mut out = [State::default(); CHUNK];
                 features::fkd_output(&origin, &w.forward(&x), &mut out);
                 world.extend_from_slice(&out);
@@ -1125,6 +1173,7 @@ mod tests {
             lr_final: 1e-4,
             batch: 64,
             seed: 5,
+            fkd_layout: FkdLayout::V1,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
@@ -1145,6 +1194,58 @@ mod tests {
         assert_eq!(a.ikd, b.ikd, "same seed, same IKD weights");
         let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg }).unwrap();
         assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
+    }
+
+    /// An actuator with a dead time: like [`lag_system`], but the speed and turn rate follow the command of
+    /// 3 steps ago, and the commands jump every 4-10 steps. The states of a history cannot tell what was
+    /// commanded over its last steps; the past controls can.
+    fn dead_time_system(steps: usize, seed: u64) -> Trajectory {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let tau = 0.05;
+        let mut s = State::default();
+        let (mut v, mut w, mut next_jump) = (1.0, 0.0, 0);
+        let mut states = Vec::new();
+        let mut controls: Vec<Control> = Vec::new();
+        for k in 0..steps {
+            if k == next_jump {
+                v = rng.random_range(0.5..3.0);
+                w = rng.random_range(-1.5..1.5);
+                next_jump = k + rng.random_range(4..11);
+            }
+            states.push(s);
+            controls.push(Control { v, omega: w });
+            let c = controls[k.saturating_sub(3)];
+            s.vx += 0.3 * (c.v - s.vx);
+            s.omega += 0.5 * (c.omega - s.omega);
+            s.vy = 0.05 * s.vx * s.omega;
+            s.theta += s.omega * tau;
+            s.x += tau * (s.vx * s.theta.cos() - s.vy * s.theta.sin());
+            s.y += tau * (s.vx * s.theta.sin() + s.vy * s.theta.cos());
+        }
+        Trajectory { source: format!("dead{seed}"), t0_ns: 0, states, controls }
+    }
+
+    #[test]
+    fn with_a_dead_time_the_past_controls_lower_the_validation_loss() {
+        let ts: Vec<Trajectory> = (0..6).map(|i| dead_time_system(400, 10 + i)).collect();
+        let ds = Dataset::from_trajectories(ts, vec![], DatasetConfig { stride: 2, ..Default::default() }).unwrap();
+        let cfg = TrainConfig {
+            hidden: 64,
+            layers: 2,
+            epochs: 20,
+            lr: 1e-3,
+            lr_final: 1e-4,
+            batch: 64,
+            seed: 3,
+            fkd_layout: FkdLayout::V1,
+            progress: false,
+        };
+        let v1 = train(&ds, &cfg).unwrap();
+        let v2 = train(&ds, &TrainConfig { fkd_layout: FkdLayout::V2, ..cfg }).unwrap();
+        assert_eq!((v1.fkd.inputs(), v2.fkd.inputs()), (FKD_IN, FKD_IN_V2));
+        let (l1, l2) = (v1.summary.fkd.final_val_loss, v2.summary.fkd.final_val_loss);
+        // Measured: v1 1.73, v2 0.87.
+        assert!(l2 < 0.7 * l1, "validation loss with past controls {l2}, without {l1}");
     }
 
     #[test]

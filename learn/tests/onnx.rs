@@ -5,12 +5,12 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fkd_common::{Control, State};
-use fkd_learn::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use fkd_learn::features::{self, FkdLayout, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
 use fkd_learn::mlp::MlpWeights;
 use fkd_learn::model::{ForwardModel, ModelError, CHUNK, HISTORY};
 use fkd_learn::onnx_export::{self, proto, random_mlp, write_onnx};
 use fkd_learn::onnx_model::{
-    fkd_metadata, ikd_metadata, runtime, MlpFkd, OnnxFkd, OnnxIkd, FKD_LAYOUT, IKD_LAYOUT, TAU_S,
+    fkd_metadata, fkd_metadata_for, ikd_metadata, runtime, MlpFkd, OnnxFkd, OnnxIkd, FKD_LAYOUT, IKD_LAYOUT, TAU_S,
 };
 use rand::{Rng, SeedableRng};
 
@@ -193,6 +193,14 @@ fn load_errors_name_the_problem() {
     OnnxFkd::load(export(&dir, "tau-close.onnx", &w, &md_tau)).expect("tau_s within 1e-9 is accepted");
     let e = load_err(&export(&dir, "ikd-layout.onnx", &w, &ikd_metadata()));
     assert!(e.contains(&format!("`layout` is \"{IKD_LAYOUT}\", expected \"{FKD_LAYOUT}\"")), "{e}");
+    // Layout v2's metadata on a v1-sized network (and the other way round): the file contradicts itself.
+    let e = load_err(&export(&dir, "v2-on-80.onnx", &w, &fkd_metadata_for(FkdLayout::V2)));
+    assert!(e.contains("`layout` is \"optim-fkd/fkd-v2\", whose input is [batch, 100]") && e.contains("contradicts"), "{e}");
+    let w2 = random_mlp(&[FkdLayout::V2.inputs(), 8, FKD_OUT], 2);
+    let e = load_err(&export(&dir, "v1-on-100.onnx", &w2, &md));
+    assert!(e.contains("`layout` is \"optim-fkd/fkd-v1\", whose input is [batch, 80]"), "{e}");
+    let e = load_err(&export(&dir, "v2-no-layout.onnx", &w2, &[]));
+    assert!(e.contains("expected \"optim-fkd/fkd-v2\""), "{e}");
 
     // An FKD file is not an IKD.
     let e = OnnxIkd::load(export(&dir, "fkd.onnx", &w, &md)).err().unwrap().to_string();
@@ -201,14 +209,22 @@ fn load_errors_name_the_problem() {
 }
 
 /// The chunked recurrence written out by hand with the reference forward pass.
-fn rollout_by_hand(w: &MlpWeights, history: &[State; HISTORY], controls: &[Control]) -> Vec<State> {
+/// With layout v2 the first call sees `past`, each later one the controls of the call before it.
+fn rollout_by_hand(
+    w: &MlpWeights,
+    history: &[State; HISTORY],
+    past: &[Control; HISTORY],
+    controls: &[Control],
+) -> Vec<State> {
     let n = controls.len();
     let mut hist = *history;
+    let mut past = *past;
     let mut out = Vec::new();
     for k in 0..n.div_ceil(CHUNK) {
         let chunk: Vec<Control> = (0..CHUNK).map(|i| controls[(k * CHUNK + i).min(n - 1)]).collect();
-        let mut row = [0f32; FKD_IN];
-        let origin = features::fkd_input(&hist, &chunk, &mut row);
+        let mut row = vec![0f32; w.inputs()];
+        let origin = features::fkd_input(&hist, &past, &chunk, &mut row);
+        past.copy_from_slice(&chunk);
         let mut states = [State::default(); CHUNK];
         features::fkd_output(&origin, &w.forward(&row), &mut states);
         out.extend(states.iter().take(n - k * CHUNK));
@@ -230,34 +246,48 @@ fn assert_states_close(got: &[State], want: &[State], what: &str) {
 fn rollout_of_25_steps_batch_3_matches_the_chunks_by_hand() {
     need_ort();
     let dir = temp_dir("rollout");
-    let w = random_mlp(&[FKD_IN, 32, 32, FKD_OUT], 11);
-    let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata())).unwrap();
-    let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-    for (n, batch) in [(25, 3), (10, 2), (1, 1), (20, 41)] {
-        let histories: Vec<[State; HISTORY]> = (0..batch).map(|_| random_history(&mut rng)).collect();
-        let controls: Vec<Control> = (0..batch * n)
-            .map(|_| Control { v: rng.random_range(0.0..4.0), omega: rng.random_range(-2.0..2.0) })
-            .collect();
-        let mut out = vec![State::default(); batch * n];
-        m.rollout(&histories, &controls, n, &mut out).unwrap();
-        let mut ref_out = out.clone();
-        reference.rollout(&histories, &controls, n, &mut ref_out).unwrap();
-        for b in 0..batch {
-            let want = rollout_by_hand(&w, &histories[b], &controls[b * n..(b + 1) * n]);
-            let what = format!("n {n}, candidate {b} of {batch}");
-            assert_states_close(&out[b * n..(b + 1) * n], &want, &what);
-            assert_states_close(&ref_out[b * n..(b + 1) * n], &want, &format!("{what} (MlpFkd)"));
+    for layout in [FkdLayout::V1, FkdLayout::V2] {
+        let w = random_mlp(&[layout.inputs(), 32, 32, FKD_OUT], 11);
+        let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata_for(layout))).unwrap();
+        assert_eq!(m.layout(), layout);
+        let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let control = |rng: &mut rand::rngs::StdRng| Control {
+            v: rng.random_range(0.0..4.0),
+            omega: rng.random_range(-2.0..2.0),
+        };
+        for (n, batch) in [(25, 3), (10, 2), (1, 1), (20, 41)] {
+            let histories: Vec<[State; HISTORY]> = (0..batch).map(|_| random_history(&mut rng)).collect();
+            let pasts: Vec<[Control; HISTORY]> =
+                (0..batch).map(|_| std::array::from_fn(|_| control(&mut rng))).collect();
+            let controls: Vec<Control> = (0..batch * n).map(|_| control(&mut rng)).collect();
+            let mut out = vec![State::default(); batch * n];
+            m.rollout(&histories, &pasts, &controls, n, &mut out).unwrap();
+            let mut ref_out = out.clone();
+            reference.rollout(&histories, &pasts, &controls, n, &mut ref_out).unwrap();
+            for b in 0..batch {
+                let want = rollout_by_hand(&w, &histories[b], &pasts[b], &controls[b * n..(b + 1) * n]);
+                let what = format!("{layout:?}: n {n}, candidate {b} of {batch}");
+                assert_states_close(&out[b * n..(b + 1) * n], &want, &what);
+                assert_states_close(&ref_out[b * n..(b + 1) * n], &want, &format!("{what} (MlpFkd)"));
+            }
+            // One history and past for every candidate.
+            m.rollout(&histories[..1], &pasts[..1], &controls, n, &mut out).unwrap();
+            for b in 0..batch {
+                let want = rollout_by_hand(&w, &histories[0], &pasts[0], &controls[b * n..(b + 1) * n]);
+                let what = format!("{layout:?}: n {n}, shared history, candidate {b}");
+                assert_states_close(&out[b * n..(b + 1) * n], &want, &what);
+            }
+            // The past controls matter to a v2 model only.
+            let other: Vec<[Control; HISTORY]> = vec![[Control { v: 9.0, omega: -3.0 }; HISTORY]];
+            let mut out2 = out.clone();
+            m.rollout(&histories[..1], &other, &controls, n, &mut out2).unwrap();
+            assert_eq!(out2 == out, layout == FkdLayout::V1, "{layout:?}: past controls used iff v2");
         }
-        // One history for every candidate.
-        m.rollout(&histories[..1], &controls, n, &mut out).unwrap();
-        for b in 0..batch {
-            let want = rollout_by_hand(&w, &histories[0], &controls[b * n..(b + 1) * n]);
-            assert_states_close(&out[b * n..(b + 1) * n], &want, &format!("n {n}, shared history, candidate {b}"));
-        }
+        let np = [[Control::default(); HISTORY]];
+        let e = m.rollout(&[random_history(&mut rng); 2], &np, &[Control::default(); 3], 3, &mut [State::default(); 3]);
+        assert!(matches!(e, Err(ModelError::Shape { what: "histories", .. })), "{e:?}");
     }
-    let e = m.rollout(&[random_history(&mut rng); 2], &[Control::default(); 3], 3, &mut [State::default(); 3]);
-    assert!(matches!(e, Err(ModelError::Shape { what: "histories", .. })), "{e:?}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -272,7 +302,7 @@ fn a_non_finite_prediction_is_an_error_naming_candidate_and_step() {
     let mut m = OnnxFkd::load(export(&dir, "inf.onnx", &w, &fkd_metadata())).unwrap();
     let h = [State::default(); HISTORY];
     let mut out = [State::default(); 2 * 5];
-    let e = m.rollout(&[h], &[Control { v: 1.0, omega: 0.0 }; 10], 5, &mut out).unwrap_err();
+    let e = m.rollout(&[h], &[[Control::default(); HISTORY]], &[Control { v: 1.0, omega: 0.0 }; 10], 5, &mut out).unwrap_err();
     assert!(matches!(e, ModelError::NonFinite { candidate: 0, step: 1 }), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

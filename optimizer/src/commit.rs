@@ -24,6 +24,8 @@
 
 use fkd_common::{actuation_mode, Actuation, Control, ControlQueue, MAX_STEPS};
 
+use crate::HISTORY;
+
 /// Actuations kept (at 20 Hz: 3.2 s, more than any latency a plan could have).
 const KEPT: usize = 64;
 
@@ -73,6 +75,24 @@ impl Commitment {
     pub fn reset(&mut self) {
         self.acts.clear();
         self.queue = None;
+    }
+
+    /// The controls in force over the 10 steps before the origin: `out[j]` at `t(ξ) - (HISTORY - j) τ` (the
+    /// dataset's rule: the newest actuation sent at or before it). `false` (and `out` unspecified) when the
+    /// newest actuation is older than the age limit at the origin or the kept ones do not reach back that far.
+    pub fn past(&self, t_origin_ns: u64, out: &mut [Control; HISTORY]) -> bool {
+        let Some(&(t_last, _, _)) = self.acts.last() else { return false };
+        if t_last + self.max_age_ns < t_origin_ns {
+            return false;
+        }
+        for (j, o) in out.iter_mut().enumerate() {
+            let Some(t) = t_origin_ns.checked_sub((HISTORY - j) as u64 * self.tau_ns) else { return false };
+            match self.acts.iter().rev().find(|(ta, _, _)| *ta <= t) {
+                Some(&(_, _, c)) => *o = c,
+                None => return false,
+            }
+        }
+        true
     }
 
     /// Fills `out` (cleared first) with the controls in force at `t(ξ) + i τ` for the steps a plan with origin
@@ -161,6 +181,25 @@ mod tests {
         // At most `max`.
         c.committed(1_060_000_000, 1_270_000_000, 2, &mut out);
         assert_eq!(out.len(), 2);
+    }
+
+    #[test]
+    fn the_past_controls_are_those_in_force_over_the_ten_steps_before_the_origin() {
+        let mut c = Commitment::new(TAU, 200_000_000);
+        let mut past = [Control::default(); HISTORY];
+        assert!(!c.past(2_000_000_000, &mut past), "no actuation yet");
+        // Speeds 1..=14 written 0.1 ms after deadlines 1.000, 1.050, ... 1.650 s.
+        for j in 0..14 {
+            c.on_actuation(&act(1_000_000_000 + j as u64 * TAU, (j + 1) as f64));
+        }
+        // Origin 1.620 s: step j starts at 1.620 - (10 - j) 0.05 = 1.120 + 0.05 j, in force: the write at or
+        // before it, i.e. deadline 1.100 + 0.05 j (speed 3 + j).
+        assert!(c.past(1_620_000_000, &mut past));
+        let v: Vec<f64> = past.iter().map(|c| c.v).collect();
+        assert_eq!(v, (3..=12).map(|v| v as f64).collect::<Vec<_>>());
+        // Reaching back before the first write kept, or a stale stream: unknown.
+        assert!(!c.past(1_400_000_000, &mut past));
+        assert!(!c.past(2_000_000_000, &mut past), "the newest actuation is 0.35 s old at the origin");
     }
 
     #[test]

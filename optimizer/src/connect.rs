@@ -309,7 +309,7 @@ impl Planner for Connector {
             }
         }
 
-        self.engine.history[0] = *history;
+        self.engine.set_history(history);
         let obj = ConnectObjective { goal: self.goal, v0: xi.vx, w0: xi.omega, tau: self.tau_s, cfg: self.weights };
         let mut best: Option<(f64, usize, f64, PlanStatus)> = None;
         let mut iterations = 0;

@@ -292,7 +292,7 @@ impl Planner for PathFollower {
         if !self.warm_start(t_free_ns) {
             self.cold_start();
         }
-        self.engine.history[0] = *history;
+        self.engine.set_history(history);
         let obj = FollowObjective { reference: &self.reference[..total], v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
         let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params, &self.solver);
         self.engine.set_committed(&[]);
@@ -319,13 +319,15 @@ impl Planner for PathFollower {
         Ok(())
     }
 
-    fn commit(&mut self, committed: &[Control]) {
+    fn commit(&mut self, past: Option<&[Control; HISTORY]>, committed: &[Control]) {
+        self.engine.set_past(past);
         self.engine.set_committed(committed);
     }
 
     fn reset(&mut self) {
         self.localizer = Localizer::new(self.cfg.localizer_back_m, self.cfg.localizer_ahead_m);
         self.engine.set_committed(&[]);
+        self.engine.set_past(None);
         self.prev_t_ns = None;
         self.located = None;
         self.last = None;
@@ -335,6 +337,7 @@ impl Planner for PathFollower {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use fkd_learn::features::implied_past_controls;
     use fkd_learn::model::KinematicBicycle;
     use proptest::prelude::*;
 
@@ -447,7 +450,7 @@ mod tests {
         let hist = on_path(&path, 1.0, 2.0, 0.0);
         // Three committed steps that steer hard left: the model must roll out through them.
         let committed = [Control { v: 2.0, omega: 1.5 }; 3];
-        f.commit(&committed);
+        f.commit(None, &committed);
         f.plan(&hist, 1_000_000_000, &mut plan).unwrap();
         let n = f.horizon_steps();
         assert_eq!((plan.controls.len(), plan.predicted.len(), f.committed_steps()), (n + 3, n + 3, 3));
@@ -456,7 +459,7 @@ mod tests {
         let cfg = OptimizerConfig::defaults();
         let mut m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
         let mut expect = [State::default(); 3];
-        m.rollout(&[hist], &committed, 3, &mut expect).unwrap();
+        m.rollout(&[hist], &[implied_past_controls(&hist)], &committed, 3, &mut expect).unwrap();
         for (a, b) in plan.predicted[..3].iter().zip(&expect) {
             assert!((a.x - b.x).abs() < 1e-9 && (a.theta - b.theta).abs() < 1e-9, "{a:?} vs {b:?}");
         }

@@ -116,12 +116,18 @@ pub trait Planner {
     /// Forgets warm starts and progress (a new run, or the car was moved).
     fn reset(&mut self);
 
-    /// The controls the car will execute from the origin state on, whatever the next plan says (see
-    /// [`commit::Commitment`]): step `i` of them is in force over `[t(ξ) + i τ, t(ξ) + (i + 1) τ)`. Applies
-    /// to the next [`Planner::plan`] call only. A planner that predicts with a model rolls out through them
-    /// and optimizes only the steps after them, so its prediction starts from the state the car will really
-    /// be in; its plan then begins with them. Default: ignored (the baselines look at the present state only).
-    fn commit(&mut self, _committed: &[Control]) {}
+    /// What the car executed and will execute around the next plan's origin (see [`commit::Commitment`]),
+    /// for the next [`Planner::plan`] call only:
+    /// - `past`: the controls the executor sent over the history's steps, oldest first (`past[HISTORY - 1]`
+    ///   drove the car into the origin state), or `None` where they are not known; a model of FKD layout v2
+    ///   takes them as input (unknown: the controls the states imply);
+    /// - `committed`: the controls the car will execute from the origin state on, whatever the next plan says:
+    ///   step `i` of them is in force over `[t(ξ) + i τ, t(ξ) + (i + 1) τ)`. A planner that predicts with a
+    ///   model rolls out through them and optimizes only the steps after them, so its prediction starts from
+    ///   the state the car will really be in; its plan then begins with them.
+    ///
+    /// Default: ignored (the baselines look at the present state only).
+    fn commit(&mut self, _past: Option<&[Control; HISTORY]>, _committed: &[Control]) {}
 }
 
 /// Checks a history before it reaches a model.

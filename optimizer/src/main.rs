@@ -101,6 +101,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let commit_cfg = OptimizerConfig::from_config(&cfg)?.commit;
     let mut commitment = Commitment::new(tau_ns, s_to_ns(commit_cfg.max_actuation_age_s));
     let mut committed = Vec::with_capacity(fkd_common::MAX_STEPS);
+    let mut past = [fkd_common::Control::default(); HISTORY];
     let clock = MonotonicClock;
     let what = match &task {
         Task::Follow { path, speed_mps } => {
@@ -171,10 +172,14 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
         };
         let t0 = clock.now_ns();
-        if commit_cfg.enabled && !resting {
-            let arrive = t0 + times.recent_max_ns(8) + s_to_ns(commit_cfg.arrival_margin_s);
-            commitment.committed(t_origin, arrive, commit_cfg.max_steps, &mut committed);
-            planner.commit(&committed);
+        if !resting {
+            committed.clear();
+            if commit_cfg.enabled {
+                let arrive = t0 + times.recent_max_ns(8) + s_to_ns(commit_cfg.arrival_margin_s);
+                commitment.committed(t_origin, arrive, commit_cfg.max_steps, &mut committed);
+            }
+            let known = commitment.past(t_origin, &mut past);
+            planner.commit(known.then_some(&past), &committed);
         }
         let r = if resting { Ok(rest_plan(&mut plan, &hist)) } else { planner.plan(&hist, t_origin, &mut plan) };
         let solve_ns = clock.now_ns() - t0;

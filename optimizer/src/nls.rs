@@ -157,6 +157,11 @@ pub struct Solved {
 pub struct Engine {
     pub model: Box<dyn ForwardModel + Send>,
     pub history: [[State; HISTORY]; 1],
+    /// The controls executed over the history (oldest first; the input of an FKD of layout v2): set with the
+    /// history by [`Engine::set_history`].
+    pub past: [[Control; HISTORY]; 1],
+    /// The executed past controls given for the next solve ([`Engine::set_past`]).
+    executed_past: Option<[Control; HISTORY]>,
     /// Committed controls (see [`Engine::set_committed`]): the first steps of every rollout, not optimized.
     committed: Vec<Control>,
     controls: Vec<Control>,
@@ -184,6 +189,8 @@ impl Engine {
         Self {
             model,
             history: [[State::default(); HISTORY]],
+            past: [[Control::default(); HISTORY]],
+            executed_past: None,
             committed: Vec::with_capacity(MAX_STEPS),
             controls: vec![Control::default(); cand * MAX_STEPS],
             states: vec![State::default(); cand * MAX_STEPS],
@@ -212,6 +219,22 @@ impl Engine {
     pub fn set_committed(&mut self, controls: &[Control]) {
         self.committed.clear();
         self.committed.extend_from_slice(&controls[..controls.len().min(MAX_STEPS)]);
+    }
+
+    /// The controls the executor sent over the next history's steps (from the `actuation` stream), or `None`
+    /// where they are not known: [`Engine::set_history`] then takes the ones the states imply.
+    pub fn set_past(&mut self, past: Option<&[Control; HISTORY]>) {
+        self.executed_past = past.copied();
+    }
+
+    /// The history of the next solves and its past controls: those given to [`Engine::set_past`] (which it
+    /// forgets: they belong to one history) or else [`fkd_learn::features::implied_past_controls`].
+    pub fn set_history(&mut self, history: &[State; HISTORY]) {
+        self.history[0] = *history;
+        self.past[0] = self
+            .executed_past
+            .take()
+            .unwrap_or_else(|| fkd_learn::features::implied_past_controls(history));
     }
 
     /// The committed controls of the next solves.
@@ -264,7 +287,7 @@ impl Engine {
         hz.expand(params, &mut self.pq);
         self.controls[..k].copy_from_slice(&self.committed);
         map.controls(&self.pq[..2 * hz.n], &mut self.controls[k..n]);
-        let finite = match self.model.rollout(&self.history, &self.controls[..n], n, &mut self.states[..n]) {
+        let finite = match self.model.rollout(&self.history, &self.past, &self.controls[..n], n, &mut self.states[..n]) {
             Ok(()) => true,
             Err(ModelError::NonFinite { .. }) => false,
             Err(e) => {
@@ -312,7 +335,7 @@ impl Engine {
             cand[..k].copy_from_slice(&self.committed);
             map.controls(pq, &mut cand[k..]);
         }
-        self.model.rollout(&self.history, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
+        self.model.rollout(&self.history, &self.past, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
         for b in 0..batch {
             obj.residuals(
                 &self.pq[b * 2 * f..(b + 1) * 2 * f],

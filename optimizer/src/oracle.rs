@@ -124,11 +124,12 @@ impl ForwardModel for SimOracle {
     fn rollout(
         &mut self,
         histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
         controls: &[Control],
         n: usize,
         out: &mut [State],
     ) -> Result<(), ModelError> {
-        let batch = check_rollout_shapes(histories, controls, n, out)?;
+        let batch = check_rollout_shapes(histories, past, controls, n, out)?;
         for b in 0..batch {
             let xi = history_of(histories, b)[HISTORY - 1];
             self.car.clone_from(&self.template);
@@ -157,12 +158,13 @@ mod tests {
         // Steady on a 2 m circle at 1 m/s (the plant's radius is the kinematic one within a few % here).
         let s0 = State { x: 0.0, y: 0.0, theta: 0.3, vx: 1.0, vy: 0.0, omega: 0.5 };
         let h = [[s0; HISTORY]];
+        let p = [[Control { v: 1.0, omega: 0.5 }; HISTORY]];
         let n = 20;
         let c = vec![Control { v: 1.0, omega: 0.5 }; n];
         let mut a = vec![State::default(); n];
         let mut b = vec![State::default(); n];
-        o.rollout(&h, &c, n, &mut a).unwrap();
-        o.rollout(&h, &c, n, &mut b).unwrap();
+        o.rollout(&h, &p, &c, n, &mut a).unwrap();
+        o.rollout(&h, &p, &c, n, &mut b).unwrap();
         assert_eq!(a, b, "deterministic");
         let end = a[n - 1];
         assert!((end.vx - 1.0).abs() < 0.05, "speed held: {end:?}");
@@ -181,7 +183,7 @@ mod tests {
         let s0 = State { vx: 3.0, ..Default::default() };
         let n = 60;
         let mut out = vec![State::default(); n];
-        o.rollout(&[[s0; HISTORY]], &vec![Control::default(); n], n, &mut out).unwrap();
+        o.rollout(&[[s0; HISTORY]], &[[Control::default(); HISTORY]], &vec![Control::default(); n], n, &mut out).unwrap();
         // The executor ramps the command down at 8 m/s²: about 0.4 s to zero.
         assert!(out[3].vx > 1.0, "{:?}", out[3]);
         // The speed loop overshoots through zero (its integral), then settles at rest: the true plant's way.

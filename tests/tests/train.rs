@@ -112,7 +112,7 @@ fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path
     let (mut xf, mut xi) = (vec![0f32; n * FKD_IN], vec![0f32; n * IKD_IN]);
     for i in 0..n {
         let w = ds.val_window(i);
-        features::fkd_input(&w.history, &w.controls[..CHUNK], &mut xf[i * FKD_IN..(i + 1) * FKD_IN]);
+        features::fkd_input(&w.history, &w.past, &w.controls[..CHUNK], &mut xf[i * FKD_IN..(i + 1) * FKD_IN]);
         features::ikd_input(&w.history, &w.future[..CHUNK], &mut xi[i * IKD_IN..(i + 1) * IKD_IN]);
     }
     let candle = |mlp: &Mlp, x: &[f32], width: usize| -> Vec<f32> {

@@ -296,6 +296,8 @@ pub struct PlannerDriver {
     commit_cfg: CommitConfig,
     commitment: Commitment,
     committed: Vec<Control>,
+    /// The controls executed over the history of the next solve.
+    past: [Control; fkd_optimizer::HISTORY],
     /// The latency charged to the last solve (`latency_s` before the first): the plan's expected arrival.
     last_charged_ns: u64,
 }
@@ -314,6 +316,7 @@ impl PlannerDriver {
             commit_cfg: commit,
             commitment: Commitment::new(tau_ns, s_to_ns(commit.max_actuation_age_s)),
             committed: Vec::with_capacity(fkd_common::MAX_STEPS),
+            past: [Control::default(); fkd_optimizer::HISTORY],
             last_charged_ns: s_to_ns(cfg.latency_s),
             planner,
             cfg,
@@ -389,14 +392,16 @@ impl PlannerDriver {
                 return;
             }
         };
+        self.committed.clear();
         if self.commit_cfg.enabled {
             // Fixed latency charges `latency_s` every solve (and `last_charged_ns` starts there); measured latency
             // expects the last solve's.
             let arrive = t + self.last_charged_ns;
             self.commitment.committed(t0, arrive, self.commit_cfg.max_steps, &mut self.committed);
-            self.planner.commit(&self.committed);
             self.stats.committed_steps += self.committed.len() as u64;
         }
+        let known = self.commitment.past(t0, &mut self.past);
+        self.planner.commit(known.then_some(&self.past), &self.committed);
         let wall = Instant::now();
         let r = self.planner.plan(&self.buf, t0, &mut self.plan);
         let wall_s = wall.elapsed().as_secs_f64();

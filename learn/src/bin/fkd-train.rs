@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
 use fkd_learn::onnx_export::export_trained;
+use fkd_learn::features::FkdLayout;
 use fkd_learn::train::{train, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]
@@ -55,6 +56,10 @@ struct Args {
     /// Share of the trajectory pieces used for validation.
     #[arg(long, default_value_t = 0.2)]
     val_fraction: f64,
+    /// FKD input layout: v1 = the paper's (past states, next controls), v2 = also the 10 past controls (what
+    /// the actuators were told over the history: a lagging servo's or ESC's hidden state; docs/onnx.md).
+    #[arg(long, value_name = "v1|v2", default_value = "v1")]
+    layout: FkdLayout,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -88,6 +93,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         lr_final: a.lr_final,
         batch: a.batch,
         seed: a.seed,
+        fkd_layout: a.layout,
         progress: !a.quiet,
     };
     tcfg.validate()?;
