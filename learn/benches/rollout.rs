@@ -128,7 +128,9 @@ fn main() {
     g.sample_size(10);
     g.bench_function("mlp_forward_baseline", |b| {
         b.iter(|| {
-            reference.rollout(&c2.histories, &[[Control::default(); HISTORY]], &c2.controls, STEPS, &mut c2.out).unwrap();
+            reference
+                .rollout(&c2.histories, &[[Control::default(); HISTORY]], &c2.controls, STEPS, &mut c2.out)
+                .unwrap();
             black_box(&c2.out);
         })
     });

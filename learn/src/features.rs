@@ -76,7 +76,13 @@ impl std::str::FromStr for FkdLayout {
 
 /// Writes controls as `v, omega` pairs.
 pub fn put_controls(controls: &[Control], out: &mut [f32]) {
-    assert_eq!(out.len(), controls.len() * CONTROL_DIM, "put_controls: {} controls, {} floats", controls.len(), out.len());
+    assert_eq!(
+        out.len(),
+        controls.len() * CONTROL_DIM,
+        "put_controls: {} controls, {} floats",
+        controls.len(),
+        out.len()
+    );
     for (o, c) in out.chunks_exact_mut(CONTROL_DIM).zip(controls) {
         o[0] = c.v as f32;
         o[1] = c.omega as f32;
@@ -106,7 +112,12 @@ fn put_history(history: &[State; HISTORY], out: &mut [f32]) -> State {
 
 /// FKD input row of layout v1 (`out` of [`FKD_IN`] floats) or v2 (`out` of [`FKD_IN_V2`]: `past` then goes
 /// after them); returns the origin (newest past state) to turn the output back into the world.
-pub fn fkd_input(history: &[State; HISTORY], past: &[Control; HISTORY], controls: &[Control], out: &mut [f32]) -> State {
+pub fn fkd_input(
+    history: &[State; HISTORY],
+    past: &[Control; HISTORY],
+    controls: &[Control],
+    out: &mut [f32],
+) -> State {
     assert!(
         controls.len() == CHUNK && (out.len() == FKD_IN || out.len() == FKD_IN_V2),
         "fkd_input: {} controls, {} floats",

@@ -635,7 +635,12 @@ impl Loss {
 
 /// [`rollout`] of a batch's rows.
 fn rows_rollout(mlp: &Mlp, r: &Rows, dev: &Device) -> Result<Tensor> {
-    rollout(mlp, &Rows::tensor(&r.hist, r.n, dev)?, &Rows::tensor(&r.past, r.n, dev)?, &Rows::tensor(&r.controls, r.n, dev)?)
+    rollout(
+        mlp,
+        &Rows::tensor(&r.hist, r.n, dev)?,
+        &Rows::tensor(&r.past, r.n, dev)?,
+        &Rows::tensor(&r.controls, r.n, dev)?,
+    )
 }
 
 /// The validation windows, materialized once.
@@ -905,9 +910,7 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
     let mut bic_e: Vec<_> = (0..4).map(|_| empty()).collect();
     let mut w_i = 0;
     for r in &val.batches {
-        let pred = rows_rollout(mlp, r, &dev)?
-            .flatten_all()?
-            .to_vec1::<f32>()?;
+        let pred = rows_rollout(mlp, r, &dev)?.flatten_all()?.to_vec1::<f32>()?;
         for b in 0..r.n {
             let w = ds.val_window(w_i);
             w_i += 1;

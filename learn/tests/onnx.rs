@@ -195,7 +195,10 @@ fn load_errors_name_the_problem() {
     assert!(e.contains(&format!("`layout` is \"{IKD_LAYOUT}\", expected \"{FKD_LAYOUT}\"")), "{e}");
     // Layout v2's metadata on a v1-sized network (and the other way round): the file contradicts itself.
     let e = load_err(&export(&dir, "v2-on-80.onnx", &w, &fkd_metadata_for(FkdLayout::V2)));
-    assert!(e.contains("`layout` is \"optim-fkd/fkd-v2\", whose input is [batch, 100]") && e.contains("contradicts"), "{e}");
+    assert!(
+        e.contains("`layout` is \"optim-fkd/fkd-v2\", whose input is [batch, 100]") && e.contains("contradicts"),
+        "{e}"
+    );
     let w2 = random_mlp(&[FkdLayout::V2.inputs(), 8, FKD_OUT], 2);
     let e = load_err(&export(&dir, "v1-on-100.onnx", &w2, &md));
     assert!(e.contains("`layout` is \"optim-fkd/fkd-v1\", whose input is [batch, 80]"), "{e}");
@@ -302,7 +305,9 @@ fn a_non_finite_prediction_is_an_error_naming_candidate_and_step() {
     let mut m = OnnxFkd::load(export(&dir, "inf.onnx", &w, &fkd_metadata())).unwrap();
     let h = [State::default(); HISTORY];
     let mut out = [State::default(); 2 * 5];
-    let e = m.rollout(&[h], &[[Control::default(); HISTORY]], &[Control { v: 1.0, omega: 0.0 }; 10], 5, &mut out).unwrap_err();
+    let e = m
+        .rollout(&[h], &[[Control::default(); HISTORY]], &[Control { v: 1.0, omega: 0.0 }; 10], 5, &mut out)
+        .unwrap_err();
     assert!(matches!(e, ModelError::NonFinite { candidate: 0, step: 1 }), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

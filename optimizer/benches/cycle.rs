@@ -274,10 +274,14 @@ fn main() {
         let mut out = vec![State::default(); 41 * 20];
         let h = [hists[hists.len() / 2]];
         let mut m = bicycle(&cfg);
-        g.bench_function("bicycle", |b| b.iter(|| m.rollout(&h, &[[Control::default(); HISTORY]], &controls, 20, &mut out).unwrap()));
+        g.bench_function("bicycle", |b| {
+            b.iter(|| m.rollout(&h, &[[Control::default(); HISTORY]], &controls, 20, &mut out).unwrap())
+        });
         if fkd_path.is_some() {
             let mut m = load();
-            g.bench_function("fkd", |b| b.iter(|| m.rollout(&h, &[[Control::default(); HISTORY]], &controls, 20, &mut out).unwrap()));
+            g.bench_function("fkd", |b| {
+                b.iter(|| m.rollout(&h, &[[Control::default(); HISTORY]], &controls, 20, &mut out).unwrap())
+            });
         }
         g.finish();
     }

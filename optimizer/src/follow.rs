@@ -468,6 +468,55 @@ mod tests {
         assert_eq!((plan.controls.len(), f.committed_steps()), (n, 0));
     }
 
+    /// The bicycle, remembering the past controls of every rollout it is asked for.
+    struct PastSpy {
+        inner: KinematicBicycle,
+        seen: std::sync::Arc<std::sync::Mutex<Vec<[Control; HISTORY]>>>,
+    }
+
+    impl ForwardModel for PastSpy {
+        fn name(&self) -> &str {
+            "spy"
+        }
+        fn tau_s(&self) -> f64 {
+            0.05
+        }
+        fn rollout(
+            &mut self,
+            h: &[[State; HISTORY]],
+            past: &[[Control; HISTORY]],
+            c: &[Control],
+            n: usize,
+            out: &mut [State],
+        ) -> Result<(), crate::ModelError> {
+            self.seen.lock().unwrap().extend_from_slice(past);
+            self.inner.rollout(h, past, c, n, out)
+        }
+    }
+
+    #[test]
+    fn the_model_gets_the_executed_past_controls_for_one_plan_else_those_the_states_imply() {
+        let cfg = OptimizerConfig::defaults();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let inner = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
+        let spy = PastSpy { inner, seen: seen.clone() };
+        let path = figure8();
+        let mut f = PathFollower::new(Box::new(spy), path.clone(), 2.0, &cfg).unwrap();
+        let mut plan = Plan::new();
+        let hist = on_path(&path, 1.0, 2.0, 0.0);
+        let executed: [Control; HISTORY] = std::array::from_fn(|j| Control { v: 1.0 + 0.1 * j as f64, omega: 0.3 });
+        f.commit(Some(&executed), &[]);
+        f.plan(&hist, 1_000_000_000, &mut plan).unwrap();
+        let got = std::mem::take(&mut *seen.lock().unwrap());
+        assert!(!got.is_empty() && got.iter().all(|p| *p == executed), "every rollout sees the executed controls");
+        // The next plan without them: the controls the states imply.
+        f.plan(&hist, 1_050_000_000, &mut plan).unwrap();
+        let got = std::mem::take(&mut *seen.lock().unwrap());
+        let implied = implied_past_controls(&hist);
+        assert!(!got.is_empty() && got.iter().all(|p| *p == implied));
+        assert_ne!(implied, executed);
+    }
+
     #[test]
     fn non_finite_history_is_an_error() {
         let path = figure8();

@@ -231,10 +231,7 @@ impl Engine {
     /// forgets: they belong to one history) or else [`fkd_learn::features::implied_past_controls`].
     pub fn set_history(&mut self, history: &[State; HISTORY]) {
         self.history[0] = *history;
-        self.past[0] = self
-            .executed_past
-            .take()
-            .unwrap_or_else(|| fkd_learn::features::implied_past_controls(history));
+        self.past[0] = self.executed_past.take().unwrap_or_else(|| fkd_learn::features::implied_past_controls(history));
     }
 
     /// The committed controls of the next solves.
@@ -287,7 +284,8 @@ impl Engine {
         hz.expand(params, &mut self.pq);
         self.controls[..k].copy_from_slice(&self.committed);
         map.controls(&self.pq[..2 * hz.n], &mut self.controls[k..n]);
-        let finite = match self.model.rollout(&self.history, &self.past, &self.controls[..n], n, &mut self.states[..n]) {
+        let finite = match self.model.rollout(&self.history, &self.past, &self.controls[..n], n, &mut self.states[..n])
+        {
             Ok(()) => true,
             Err(ModelError::NonFinite { .. }) => false,
             Err(e) => {

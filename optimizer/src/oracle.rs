@@ -183,7 +183,8 @@ mod tests {
         let s0 = State { vx: 3.0, ..Default::default() };
         let n = 60;
         let mut out = vec![State::default(); n];
-        o.rollout(&[[s0; HISTORY]], &[[Control::default(); HISTORY]], &vec![Control::default(); n], n, &mut out).unwrap();
+        o.rollout(&[[s0; HISTORY]], &[[Control::default(); HISTORY]], &vec![Control::default(); n], n, &mut out)
+            .unwrap();
         // The executor ramps the command down at 8 m/s²: about 0.4 s to zero.
         assert!(out[3].vx > 1.0, "{:?}", out[3]);
         // The speed loop overshoots through zero (its integral), then settles at rest: the true plant's way.

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
-use fkd_learn::onnx_export::export_trained;
 use fkd_learn::features::FkdLayout;
+use fkd_learn::onnx_export::export_trained;
 use fkd_learn::train::{train, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]

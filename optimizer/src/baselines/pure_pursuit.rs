@@ -168,7 +168,13 @@ impl Planner for PurePursuit {
         let c = self.limits.clip(Control { v, omega: v * kappa });
         out.controls.resize(self.cfg.steps, c);
         out.predicted.resize(self.cfg.steps, State::default());
-        self.bicycle.rollout(std::slice::from_ref(history), &[[Control::default(); HISTORY]], &out.controls, self.cfg.steps, &mut out.predicted)?;
+        self.bicycle.rollout(
+            std::slice::from_ref(history),
+            &[[Control::default(); HISTORY]],
+            &out.controls,
+            self.cfg.steps,
+            &mut out.predicted,
+        )?;
         out.cost = located.lateral * located.lateral;
         out.iterations = 0;
         Ok(())
