@@ -72,6 +72,11 @@ pub struct TrainConfig {
     pub seed: u64,
     /// The FKD's input layout: v1 (the paper's: past states, next controls) or v2 (also the past controls).
     pub fkd_layout: FkdLayout,
+    /// Gradients with a larger global L2 norm are scaled down to it before each Adam step (0: never). The
+    /// FKD's training is a recurrence over 6 calls, an RNN: one batch whose rollout runs away can otherwise
+    /// blow its gradient up and Adam's moments with it, and the training never recovers (seen at epoch 10 of
+    /// a 40-epoch run: loss 0.5 -> 5e9).
+    pub max_grad_norm: f64,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -88,6 +93,7 @@ impl Default for TrainConfig {
             batch: 256,
             seed: 0,
             fkd_layout: FkdLayout::V1,
+            max_grad_norm: 10.0,
             progress: false,
         }
     }
@@ -99,6 +105,12 @@ impl TrainConfig {
             return Err(TrainError::Config(format!(
                 "hidden {}, layers {}, epochs {} and batch {} must all be at least 1",
                 self.hidden, self.layers, self.epochs, self.batch
+            )));
+        }
+        if !(self.max_grad_norm.is_finite() && self.max_grad_norm >= 0.0) {
+            return Err(TrainError::Config(format!(
+                "max_grad_norm {}: expected a number >= 0 (0: no clipping)",
+                self.max_grad_norm
             )));
         }
         if !(self.lr.is_finite() && self.lr > 0.0 && self.lr_final.is_finite() && self.lr_final > 0.0) {
@@ -503,6 +515,10 @@ pub struct ModelSummary {
     pub seconds: f64,
     /// Training windows per second of optimization (forward + backward + Adam; validation excluded).
     pub samples_per_s: f64,
+    /// Median and largest global gradient norm before clipping, and the share of steps clipped.
+    pub grad_norm_median: f64,
+    pub grad_norm_max: f64,
+    pub clipped_fraction: f64,
 }
 
 /// Errors at one horizon.
@@ -683,7 +699,9 @@ fn train_one(
         Kind::Ikd => "ikd",
     };
     let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
-    let mut opt = AdamW::new(net.vars(), params)?;
+    let vars = net.vars();
+    let mut opt = AdamW::new(vars.clone(), params)?;
+    let mut grad_norms: Vec<f64> = Vec::new();
     let n = ds.train_windows.len();
     let mut progress = Progress { on: cfg.progress, name, last: Instant::now() };
     let t_start = Instant::now();
@@ -702,7 +720,10 @@ fn train_one(
             let rows = Rows::from_windows(&ws);
             let l = loss.batch(&net.mlp()?, &rows, dev)?;
             opt.set_learning_rate(cosine_lr(cfg, iterations, total));
-            opt.backward_step(&l)?;
+            let mut grads = l.backward()?;
+            let gn = clip_gradients(&mut grads, &vars, cfg.max_grad_norm)?;
+            grad_norms.push(gn);
+            opt.step(&grads)?;
             let lv = l.to_scalar::<f32>()?;
             if !lv.is_finite() {
                 return Err(TrainError::Diverged { model: name, loss: lv, epoch: epoch + 1 });
@@ -745,7 +766,35 @@ fn train_one(
         epochs,
         seconds: t_start.elapsed().as_secs_f64(),
         samples_per_s: samples as f64 / opt_s.max(1e-9),
+        grad_norm_median: percentile(&mut grad_norms.clone(), 0.5),
+        grad_norm_max: grad_norms.iter().copied().fold(0.0, f64::max),
+        clipped_fraction: if cfg.max_grad_norm > 0.0 {
+            grad_norms.iter().filter(|&&g| g > cfg.max_grad_norm).count() as f64 / grad_norms.len().max(1) as f64
+        } else {
+            0.0
+        },
     })
+}
+
+/// Scales the gradients of `vars` down to a global L2 norm of `max` when it is larger (`max` 0: never);
+/// returns the norm before.
+fn clip_gradients(grads: &mut candle_core::backprop::GradStore, vars: &[Var], max: f64) -> Result<f64> {
+    let mut sq = 0f64;
+    for v in vars {
+        if let Some(g) = grads.get(v.as_tensor()) {
+            sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+        }
+    }
+    let norm = sq.sqrt();
+    if max > 0.0 && norm > max {
+        let k = max / norm;
+        for v in vars {
+            if let Some(g) = grads.remove(v.as_tensor()) {
+                grads.insert(v.as_tensor(), (g * k)?);
+            }
+        }
+    }
+    Ok(norm)
 }
 
 /// The learning rate of iteration `i` of `total`: a cosine from `lr` to `lr_final`.
@@ -1177,6 +1226,7 @@ mod tests {
             batch: 64,
             seed: 5,
             fkd_layout: FkdLayout::V1,
+            max_grad_norm: 10.0,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
@@ -1241,6 +1291,7 @@ mod tests {
             batch: 64,
             seed: 3,
             fkd_layout: FkdLayout::V1,
+            max_grad_norm: 10.0,
             progress: false,
         };
         let v1 = train(&ds, &cfg).unwrap();
@@ -1249,6 +1300,26 @@ mod tests {
         let (l1, l2) = (v1.summary.fkd.final_val_loss, v2.summary.fkd.final_val_loss);
         // Measured: v1 1.73, v2 0.87.
         assert!(l2 < 0.7 * l1, "validation loss with past controls {l2}, without {l1}");
+    }
+
+    #[test]
+    fn gradients_are_clipped_to_the_global_norm() {
+        let dev = Device::Cpu;
+        let (a, b) = (Var::new(&[1f32, 2.0], &dev).unwrap(), Var::new(&[1f32], &dev).unwrap());
+        // d/da = (3, 0), d/db = 4: norm 5.
+        let loss = || {
+            let la = (a.as_tensor().narrow(0, 0, 1).unwrap() * 3.0).unwrap().sum_all().unwrap();
+            (la + (b.as_tensor() * 4.0).unwrap().sum_all().unwrap()).unwrap()
+        };
+        let vars = [a.clone(), b.clone()];
+        let mut g = loss().backward().unwrap();
+        assert!((clip_gradients(&mut g, &vars, 10.0).unwrap() - 5.0).abs() < 1e-6);
+        assert_eq!(g.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap(), vec![4.0], "under the limit: unchanged");
+        let mut g = loss().backward().unwrap();
+        assert!((clip_gradients(&mut g, &vars, 1.0).unwrap() - 5.0).abs() < 1e-6, "the norm before clipping");
+        let ga = g.get(a.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        let gb = g.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+        assert!((ga[0] - 0.6).abs() < 1e-6 && ga[1] == 0.0 && (gb[0] - 0.8).abs() < 1e-6, "{ga:?} {gb:?}");
     }
 
     #[test]

@@ -60,6 +60,10 @@ struct Args {
     /// the actuators were told over the history: a lagging servo's or ESC's hidden state; docs/onnx.md).
     #[arg(long, value_name = "v1|v2", default_value = "v1")]
     layout: FkdLayout,
+    /// Clip the global gradient norm to this before each Adam step (0: no clipping): the recurrent rollout is
+    /// an RNN, and one runaway batch can otherwise wreck a training run.
+    #[arg(long, default_value_t = 10.0)]
+    max_grad_norm: f64,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -94,6 +98,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         batch: a.batch,
         seed: a.seed,
         fkd_layout: a.layout,
+        max_grad_norm: a.max_grad_norm,
         progress: !a.quiet,
     };
     tcfg.validate()?;
@@ -143,6 +148,12 @@ fn report(s: &TrainSummary) {
         s.ikd.seconds,
         s.ikd.final_train_loss,
         s.ikd.final_val_loss
+    );
+    eprintln!(
+        "fkd-train: FKD gradient norm median {:.2}, max {:.3e}, {:.1} % of the steps clipped",
+        s.fkd.grad_norm_median,
+        s.fkd.grad_norm_max,
+        100.0 * s.fkd.clipped_fraction
     );
     eprintln!("validation, median position error [m] (heading [rad]), FKD vs kinematic bicycle:");
     eprintln!("{:>12} {:>7}  {:>26}  {:>26}  {:>26}  {:>26}", "band", "windows", "0.5 s", "1 s", "2 s", "3 s");
