@@ -8,7 +8,7 @@ use std::process::{Command, Output};
 use candle_core::{Device, Tensor};
 use fkd_e2e::{bin, temp_path};
 use fkd_learn::dataset::{Dataset, DatasetConfig};
-use fkd_learn::features::{self, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use fkd_learn::features::{self, FKD_OUT, IKD_IN, IKD_OUT};
 use fkd_learn::mlp::MlpWeights;
 use fkd_learn::model::CHUNK;
 use fkd_learn::onnx_model::{OnnxFkd, OnnxIkd};
@@ -46,8 +46,9 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     let fkd: serde_json::Value = serde_json::from_str(&read(&a, "fkd_weights.json")).unwrap();
     let layers = fkd["layers"].as_array().unwrap();
     assert_eq!(layers.len(), 3);
-    assert_eq!((layers[0]["inputs"].as_u64(), layers[2]["outputs"].as_u64()), (Some(80), Some(60)));
-    assert_eq!(fkd["in_std"].as_array().unwrap().len(), 80);
+    // Layout v2: 60 past-state floats, 20 of the next controls, 20 of the past controls.
+    assert_eq!((layers[0]["inputs"].as_u64(), layers[2]["outputs"].as_u64()), (Some(100), Some(60)));
+    assert_eq!(fkd["in_std"].as_array().unwrap().len(), 100);
     let ikd: serde_json::Value = serde_json::from_str(&read(&a, "ikd_weights.json")).unwrap();
     assert_eq!(ikd["layers"][0]["inputs"].as_u64(), Some(120));
 
@@ -87,7 +88,8 @@ fn repo_root() -> PathBuf {
 fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path) {
     let python = repo_root().join(".venv/bin/python3");
     assert!(python.is_file(), "this test needs {} with `onnx`: run scripts/setup", python.display());
-    for (m, layout) in [("fkd.onnx", "optim-fkd/fkd-v1"), ("ikd.onnx", "optim-fkd/ikd-v1")] {
+    // fkd-train's default FKD layout is v2 (with the past controls).
+    for (m, layout) in [("fkd.onnx", "optim-fkd/fkd-v2"), ("ikd.onnx", "optim-fkd/ikd-v1")] {
         let o =
             Command::new(&python).arg(repo_root().join("learn/tests/onnx_check.py")).arg(dir.join(m)).output().unwrap();
         let so = String::from_utf8_lossy(&o.stdout);
@@ -109,10 +111,13 @@ fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path
         .unwrap();
     let n = ds.val_windows.len();
     assert!(n > 100, "{n} validation windows");
-    let (mut xf, mut xi) = (vec![0f32; n * FKD_IN], vec![0f32; n * IKD_IN]);
+    // The layout fkd-train chose (its default): the rows are as wide as the model's input.
+    let fw = fkd.layout().inputs();
+    assert_eq!(fkd_c.inputs(), fw);
+    let (mut xf, mut xi) = (vec![0f32; n * fw], vec![0f32; n * IKD_IN]);
     for i in 0..n {
         let w = ds.val_window(i);
-        features::fkd_input(&w.history, &w.past, &w.controls[..CHUNK], &mut xf[i * FKD_IN..(i + 1) * FKD_IN]);
+        features::fkd_input(&w.history, &w.past, &w.controls[..CHUNK], &mut xf[i * fw..(i + 1) * fw]);
         features::ikd_input(&w.history, &w.future[..CHUNK], &mut xi[i * IKD_IN..(i + 1) * IKD_IN]);
     }
     let candle = |mlp: &Mlp, x: &[f32], width: usize| -> Vec<f32> {
@@ -120,7 +125,7 @@ fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path
         mlp.predict(&t).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap()
     };
     let max_diff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-    let (yf, yi) = (candle(&fkd_c, &xf, FKD_IN), candle(&ikd_c, &xi, IKD_IN));
+    let (yf, yi) = (candle(&fkd_c, &xf, fw), candle(&ikd_c, &xi, IKD_IN));
     let of = fkd.forward_rows(&xf).unwrap().to_vec();
     let oi = ikd.forward_rows(&xi).unwrap().to_vec();
     assert_eq!((of.len(), oi.len()), (n * FKD_OUT, n * IKD_OUT));

@@ -56,9 +56,10 @@ struct Args {
     /// Share of the trajectory pieces used for validation.
     #[arg(long, default_value_t = 0.2)]
     val_fraction: f64,
-    /// FKD input layout: v1 = the paper's (past states, next controls), v2 = also the 10 past controls (what
-    /// the actuators were told over the history: a lagging servo's or ESC's hidden state; docs/onnx.md).
-    #[arg(long, value_name = "v1|v2", default_value = "v1")]
+    /// FKD input layout: v2 = past states, next controls and the 10 past controls (what the actuators were
+    /// told over the history: a lagging servo's or ESC's hidden state; docs/onnx.md); v1 = the paper's (no
+    /// past controls).
+    #[arg(long, value_name = "v1|v2", default_value = "v2")]
     layout: FkdLayout,
     /// Clip the global gradient norm to this before each Adam step (0: no clipping): the recurrent rollout is
     /// an RNN, and one runaway batch can otherwise wreck a training run.
