@@ -5,6 +5,7 @@ pub mod closed_loop;
 pub mod eval;
 pub mod export;
 pub mod lockstep;
+pub mod mcap_export;
 pub mod metrics;
 pub mod monitor;
 pub mod teleop;

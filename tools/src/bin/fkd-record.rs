@@ -1,4 +1,4 @@
-//! `fkd-record`: records every stream to one crash-safe file; exports it to CSV; summarizes it.
+//! `fkd-record`: records every stream to one crash-safe file; exports it to CSV or MCAP; summarizes it.
 
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
@@ -11,7 +11,11 @@ use fkd_common::record::{Header, Reader, SeqCount, Stream, Writer};
 use fkd_common::*;
 
 #[derive(Parser, Debug)]
-#[command(name = "fkd-record", version, about = "Record every stream to one file; export it to CSV; summarize it")]
+#[command(
+    name = "fkd-record",
+    version,
+    about = "Record every stream to one file; export it to CSV or MCAP (Foxglove); summarize it"
+)]
 struct Args {
     #[command(subcommand)]
     cmd: Cmd,
@@ -28,17 +32,27 @@ enum Cmd {
         /// Stop after this many seconds.
         #[arg(long, value_name = "SECONDS")]
         duration: Option<f64>,
+        /// Also write the recording as MCAP to this file when recording stops (the *.fkdlog stays the
+        /// crash-safe copy: after a crash, `fkd-record export FILE --mcap OUT` makes the MCAP from it).
+        #[arg(long, value_name = "OUT.mcap")]
+        mcap: Option<PathBuf>,
         #[command(flatten)]
         sys: SystemArgs,
     },
-    /// Write one CSV per stream into DIR (numpy: genfromtxt(path, delimiter=",", names=True)). A file cut
-    /// short by a crash exports everything up to its last complete record.
+    /// Write one CSV per stream into DIR (numpy: genfromtxt(path, delimiter=",", names=True)), or with
+    /// --mcap one MCAP file (JSON messages: one channel per stream plus Foxglove poses, /tf and the plan's
+    /// predicted poses; see docs/mcap.md). A file cut short by a crash exports everything up to its last
+    /// complete record.
+    #[command(group = clap::ArgGroup::new("target").required(true))]
     Export {
         /// The recording.
         file: PathBuf,
-        /// Output directory.
-        #[arg(long, value_name = "DIR")]
-        out: PathBuf,
+        /// Output directory for the CSV files.
+        #[arg(long, value_name = "DIR", group = "target")]
+        out: Option<PathBuf>,
+        /// Output MCAP file.
+        #[arg(long, value_name = "OUT.mcap", group = "target")]
+        mcap: Option<PathBuf>,
     },
     /// Print the header and per-stream counts of a recording.
     Info {
@@ -49,8 +63,12 @@ enum Cmd {
 
 fn main() {
     let r = match Args::parse().cmd {
-        Cmd::Record { out, duration, sys } => record(out, duration, sys),
-        Cmd::Export { file, out } => export(file, out),
+        Cmd::Record { out, duration, mcap, sys } => {
+            record(&out, duration, sys).and_then(|()| mcap.map_or(Ok(()), |m| export_mcap(&out, &m)))
+        }
+        Cmd::Export { file, out: Some(out), .. } => export(file, out),
+        Cmd::Export { file, mcap: Some(m), .. } => export_mcap(&file, &m),
+        Cmd::Export { .. } => unreachable!("clap requires --out or --mcap"),
         Cmd::Info { file } => info(file),
     };
     exit_on_error("fkd-record", r);
@@ -82,13 +100,13 @@ fn summary_line(name: &str, c: &SeqCount) -> String {
     format!("  {name:<10} {:>9} written {:>7} missed {:>4} publisher restarts", c.written, c.missed, c.restarts)
 }
 
-fn record(out: PathBuf, duration: Option<f64>, sys: SystemArgs) -> Result<(), Box<dyn std::error::Error>> {
+fn record(out: &std::path::Path, duration: Option<f64>, sys: SystemArgs) -> Result<(), Box<dyn std::error::Error>> {
     let (cfg, prefix) = sys.load()?;
     let stop = shutdown_flag()?;
     let clock = MonotonicClock;
     let start = clock.now_ns();
     let header = Header::new(format!("fkd-record {}", env!("CARGO_PKG_VERSION")), prefix.clone(), cfg.to_toml(), start);
-    let mut w = Writer::create(&out, &header)?;
+    let mut w = Writer::create(out, &header)?;
     let node = ipc::node("fkd-record", &prefix)?;
     let p = prefix.as_str();
     let mut sensor = Tap::<SensorSample>::new(&node, p, &ipc::SENSOR, Stream::Sensor)?;
@@ -146,18 +164,35 @@ fn record(out: PathBuf, duration: Option<f64>, sys: SystemArgs) -> Result<(), Bo
     Ok(())
 }
 
+fn note_cut(cut: Option<&fkd_common::record::Cut>) {
+    if let Some(cut) = cut {
+        eprintln!(
+            "fkd-record: note: the file ends early at byte {} ({}); everything before it was exported",
+            cut.offset, cut.reason
+        );
+    }
+}
+
 fn export(file: PathBuf, out: PathBuf) -> Result<(), Box<dyn std::error::Error>> {
     let s = fkd_tools::export::export(&file, &out)?;
     eprintln!("fkd-record: exported {} to {}:", file.display(), out.display());
     for (name, c) in &s.counts {
         eprintln!("{}", summary_line(name, c));
     }
-    if let Some(cut) = &s.cut {
-        eprintln!(
-            "fkd-record: note: the file ends early at byte {} ({}); everything before it was exported",
-            cut.offset, cut.reason
-        );
+    note_cut(s.cut.as_ref());
+    Ok(())
+}
+
+fn export_mcap(file: &std::path::Path, out: &std::path::Path) -> Result<(), Box<dyn std::error::Error>> {
+    let s = fkd_tools::mcap_export::export_mcap(file, out)?;
+    eprintln!("fkd-record: exported {} to {}:", file.display(), out.display());
+    for (name, c) in &s.records {
+        eprintln!("{}", summary_line(name, c));
     }
+    for (topic, n) in &s.messages {
+        eprintln!("  {topic:<22} {n:>9} messages");
+    }
+    note_cut(s.cut.as_ref());
     Ok(())
 }
 
