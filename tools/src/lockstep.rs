@@ -431,6 +431,13 @@ impl PlannerDriver {
 pub enum Driver {
     Teleop(Box<TeleopDriver>),
     Planner(Box<PlannerDriver>),
+    /// A constant control every period, as `fkd-const-control` publishes it (change it between runs with
+    /// [`Lockstep::driver_mut`]); `None` publishes nothing, and the executor's watchdog brakes.
+    Constant {
+        control: Option<Control>,
+        slots: usize,
+        seq: u64,
+    },
 }
 
 impl Driver {
@@ -526,6 +533,7 @@ impl Lockstep {
         match &self.driver {
             Driver::Teleop(d) => s.arena_returns = d.policy.returns(),
             Driver::Planner(d) => s.planner = d.stats,
+            Driver::Constant { .. } => {}
         }
         s
     }
@@ -602,21 +610,31 @@ impl Lockstep {
         match &mut self.driver {
             Driver::Teleop(d) => d.latest = Some(*e),
             Driver::Planner(d) => d.on_state(e),
+            Driver::Constant { .. } => {}
         }
     }
 
     fn control_period(&mut self, t: u64, sink: &mut impl Sink) -> Result<(), LockstepError> {
-        if let Driver::Teleop(d) = &mut self.driver {
-            // Teleop: only with a fresh, valid state (as the live process).
-            let fresh = d.latest.filter(|e| e.flags & VALID != 0 && t.saturating_sub(e.t_ns) <= d.max_state_age_ns);
-            if let Some(e) = fresh {
-                let c = d.policy.step(&e.state, self.tau_ns as f64 * 1e-9);
-                let q = constant_queue(d.seq, t, self.tau_ns, d.slots, c);
-                d.seq += 1;
-                self.stats.queue += 1;
-                sink.queue(&q)?;
-                self.queue = Some(q);
+        let published = match &mut self.driver {
+            Driver::Teleop(d) => {
+                // Teleop: only with a fresh, valid state (as the live process).
+                let fresh = d.latest.filter(|e| e.flags & VALID != 0 && t.saturating_sub(e.t_ns) <= d.max_state_age_ns);
+                fresh.map(|e| {
+                    let c = d.policy.step(&e.state, self.tau_ns as f64 * 1e-9);
+                    d.seq += 1;
+                    constant_queue(d.seq - 1, t, self.tau_ns, d.slots, c)
+                })
             }
+            Driver::Constant { control: Some(c), slots, seq } => {
+                *seq += 1;
+                Some(constant_queue(*seq - 1, t, self.tau_ns, *slots, *c))
+            }
+            Driver::Constant { control: None, .. } | Driver::Planner(_) => None,
+        };
+        if let Some(q) = published {
+            self.stats.queue += 1;
+            sink.queue(&q)?;
+            self.queue = Some(q);
         }
         // Executor period, then the bytes cross the loopback to the simulated VESC and back.
         let (act, tel) = self.exec.tick(self.queue.as_ref(), t, t, &mut |_| {});

@@ -3,12 +3,13 @@
 
 use std::process::Command;
 
-const TOOLS: [&str; 5] = [
+const TOOLS: [&str; 6] = [
     env!("CARGO_BIN_EXE_fkd-teleop"),
     env!("CARGO_BIN_EXE_fkd-record"),
     env!("CARGO_BIN_EXE_fkd-monitor"),
     env!("CARGO_BIN_EXE_fkd-collect-fast"),
     env!("CARGO_BIN_EXE_fkd-lockstep"),
+    env!("CARGO_BIN_EXE_fkd-calibrate"),
 ];
 
 #[test]
@@ -57,5 +58,24 @@ fn bad_inputs_are_named() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("/nonexistent.fkdlog"), "{err}");
+    let cases: [&[&str]; 2] = [&["export", "/nonexistent.fkdlog", "--mcap", "/tmp/x.mcap"], &["/nonexistent.fkdlog"]];
+    for args in cases {
+        let bin =
+            if args[0] == "export" { env!("CARGO_BIN_EXE_fkd-record") } else { env!("CARGO_BIN_EXE_fkd-calibrate") };
+        let out = Command::new(bin).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains("/nonexistent.fkdlog"), "{bin}: {err}");
+    }
+    // export needs a target: --out DIR or --mcap FILE.
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-record")).args(["export", "/nonexistent.fkdlog"]).output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--out") && err.contains("--mcap"), "{err}");
+    // A bad calibration parameter is named.
+    let out = Command::new(env!("CARGO_BIN_EXE_fkd-calibrate"))
+        .args(["/nonexistent.fkdlog", "--wheelbase", "0.3", "--settle", "-1"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("--settle -1"), "{err}");
     let _ = std::fs::remove_file(cfg);
 }
