@@ -1,10 +1,12 @@
 //! Optim-FKD tools: teleoperation (`fkd-teleop`), recording (`fkd-record`), the latency monitor
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
+pub mod calibrate;
 pub mod closed_loop;
 pub mod eval;
 pub mod export;
 pub mod lockstep;
+pub mod mcap_export;
 pub mod metrics;
 pub mod monitor;
 pub mod teleop;
