@@ -1185,8 +1185,18 @@ mod tests {
         }
     }
 
-    /// A known system: the speed and the turn rate follow the commands with first-order lags, the pose
-    /// integrates them; smooth random commands.
+    /// One step of the known system: the speed and the turn rate follow the command `c` with first-order
+    /// lags, the pose integrates them.
+    fn lag_step(s: &mut State, c: &Control, tau: f64) {
+        s.vx += 0.3 * (c.v - s.vx);
+        s.omega += 0.5 * (c.omega - s.omega);
+        s.vy = 0.05 * s.vx * s.omega;
+        s.theta += s.omega * tau;
+        s.x += tau * (s.vx * s.theta.cos() - s.vy * s.theta.sin());
+        s.y += tau * (s.vx * s.theta.sin() + s.vy * s.theta.cos());
+    }
+
+    /// A known system ([`lag_step`]) driven by smooth random commands.
     pub(crate) fn lag_system(steps: usize, seed: u64) -> Trajectory {
         let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
         let tau = 0.05;
@@ -1202,12 +1212,7 @@ mod tests {
             let c = Control { v, omega: w };
             states.push(s);
             controls.push(c);
-            s.vx += 0.3 * (c.v - s.vx);
-            s.omega += 0.5 * (c.omega - s.omega);
-            s.vy = 0.05 * s.vx * s.omega;
-            s.theta += s.omega * tau;
-            s.x += tau * (s.vx * s.theta.cos() - s.vy * s.theta.sin());
-            s.y += tau * (s.vx * s.theta.sin() + s.vy * s.theta.cos());
+            lag_step(&mut s, &c, tau);
         }
         Trajectory { source: format!("lag{seed}"), t0_ns: 0, states, controls }
     }
@@ -1268,12 +1273,7 @@ mod tests {
             states.push(s);
             controls.push(Control { v, omega: w });
             let c = controls[k.saturating_sub(3)];
-            s.vx += 0.3 * (c.v - s.vx);
-            s.omega += 0.5 * (c.omega - s.omega);
-            s.vy = 0.05 * s.vx * s.omega;
-            s.theta += s.omega * tau;
-            s.x += tau * (s.vx * s.theta.cos() - s.vy * s.theta.sin());
-            s.y += tau * (s.vx * s.theta.sin() + s.vy * s.theta.cos());
+            lag_step(&mut s, &c, tau);
         }
         Trajectory { source: format!("dead{seed}"), t0_ns: 0, states, controls }
     }
