@@ -4,12 +4,25 @@
 //! created with, so every process opens a service through [`open`] with the settings of its [`Topic`].
 //! Names are `<prefix>/<topic>`; the prefix (default `fkd`, config `ipc.prefix`) lets tests and several
 //! cars on one machine run side by side.
+//!
+//! **Wake-ups.** Beside each publish-subscribe service runs an iceoryx2 *event* service of the same name
+//! ([`open_event`]). [`Pub::send`] notifies it after every sample; [`Sub::wait`] sleeps in the kernel on its
+//! listener until a notification or a timeout, so a process with nothing to do costs nothing and a sample
+//! is taken within a wake-up (tens of µs) of its publication instead of a poll interval. A publisher in another
+//! language does the same: publish the sample, then `notify()` a notifier of the event service with the
+//! topic's name (default event id 0). A publisher that does not notify is still received, at the waiting
+//! process's timeout.
 
 use core::fmt::Debug;
 
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 
 use crate::messages::*;
@@ -81,6 +94,10 @@ pub enum IpcError {
     Send { service: String, reason: String },
     #[error("cannot receive on service {service:?}: {reason}")]
     Receive { service: String, reason: String },
+    #[error("cannot notify the event service {service:?} (the sample was sent): {reason}")]
+    Notify { service: String, reason: String },
+    #[error("cannot wait on the event service {service:?}: {reason}")]
+    Wait { service: String, reason: String },
 }
 
 pub type Node = iceoryx2::node::Node<ipc::Service>;
@@ -139,11 +156,29 @@ pub fn open<T: TopicType>(
         })
 }
 
-/// A publisher on `topic` that stamps nothing itself: callers fill `seq` and times.
+/// Opens (or creates) the event service beside `topic`'s publish-subscribe service: the same name, the
+/// settings every process shares.
+pub fn open_event(node: &Node, prefix: &str, topic: &Topic) -> Result<EventFactory<ipc::Service>, IpcError> {
+    let name = service_name(prefix, topic);
+    let service_name: ServiceName =
+        name.as_str().try_into().map_err(|e| IpcError::BadName { name: name.clone(), reason: format!("{e:?}") })?;
+    node.service_builder(&service_name)
+        .event()
+        .max_notifiers(MAX_PUBLISHERS)
+        .max_listeners(MAX_SUBSCRIBERS)
+        .max_nodes(MAX_NODES)
+        .open_or_create()
+        .map_err(|e| IpcError::Service { service: name, payload: "event", reason: format!("{e:?}") })
+}
+
+/// A publisher on `topic` that stamps nothing itself: callers fill `seq` and times. Every sample is
+/// followed by a notification on the topic's event service (module docs).
 pub struct Pub<T: TopicType> {
     service: String,
     publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
     _factory: PortFactory<ipc::Service, T, ()>,
+    _event: EventFactory<ipc::Service>,
 }
 
 impl<T: TopicType> Pub<T> {
@@ -155,20 +190,27 @@ impl<T: TopicType> Pub<T> {
             what: "publisher",
             reason: format!("{e:?}"),
         })?;
-        Ok(Self { service, publisher, _factory: factory })
+        let event = open_event(node, prefix, topic)?;
+        let notifier = event.notifier_builder().create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            what: "notifier",
+            reason: format!("{e:?}"),
+        })?;
+        Ok(Self { service, publisher, notifier, _factory: factory, _event: event })
     }
 
-    /// Sends a copy of `value` to every subscriber (no allocation).
+    /// Sends a copy of `value` to every subscriber (no allocation), then wakes the waiting ones.
     pub fn send(&self, value: &T) -> Result<(), IpcError> {
         let sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| IpcError::Send { service: self.service.clone(), reason: format!("{e:?}") })?;
         let sample = sample.write_payload(*value);
-        sample
-            .send()
+        sample.send().map_err(|e| IpcError::Send { service: self.service.clone(), reason: format!("{e:?}") })?;
+        self.notifier
+            .notify()
             .map(|_| ())
-            .map_err(|e| IpcError::Send { service: self.service.clone(), reason: format!("{e:?}") })
+            .map_err(|e| IpcError::Notify { service: self.service.clone(), reason: format!("{e:?}") })
     }
 
     pub fn service(&self) -> &str {
@@ -176,11 +218,13 @@ impl<T: TopicType> Pub<T> {
     }
 }
 
-/// A subscriber on `topic`.
+/// A subscriber on `topic`, with a listener on its event service for [`Sub::wait`].
 pub struct Sub<T: TopicType> {
     service: String,
     subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
     _factory: PortFactory<ipc::Service, T, ()>,
+    _event: EventFactory<ipc::Service>,
 }
 
 impl<T: TopicType> Sub<T> {
@@ -203,7 +247,28 @@ impl<T: TopicType> Sub<T> {
             what: "subscriber",
             reason: format!("{e:?}"),
         })?;
-        Ok(Self { service, subscriber, _factory: factory })
+        let event = open_event(node, prefix, topic)?;
+        let listener = event.listener_builder().create().map_err(|e| IpcError::Port {
+            service: service.clone(),
+            what: "listener",
+            reason: format!("{e:?}"),
+        })?;
+        Ok(Self { service, subscriber, listener, _factory: factory, _event: event })
+    }
+
+    /// Sleeps in the kernel until a publisher notifies this topic or `timeout` passes; returns at once
+    /// when a sample is already pending. A wake-up is a hint: [`Sub::recv`] may still find nothing (a
+    /// notification of a sample already taken), and a publisher that does not notify is only seen at the
+    /// timeout. Pending notifications are consumed, so the next wait sleeps.
+    pub fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
+        let err = |e: &dyn Debug| IpcError::Wait { service: self.service.clone(), reason: format!("{e:?}") };
+        let pending = self.subscriber.has_samples().map_err(|e| err(&e))?;
+        if pending {
+            self.listener.try_wait(|_| {}).map_err(|e| err(&e))?;
+        } else {
+            self.listener.timed_wait(|_| {}, timeout).map_err(|e| err(&e))?;
+        }
+        Ok(())
     }
 
     /// The next sample in arrival order, copied out.

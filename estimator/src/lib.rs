@@ -151,6 +151,13 @@ impl EstimatorCore {
         Ok(self.estimate(state, s.t_meas_ns, now_ns, s.seq, s.t_pub_ns, VALID))
     }
 
+    /// When [`EstimatorCore::on_idle`] has something to publish next if no sample arrives: the STALE
+    /// deadline after the last sample, or the next repeat. `None` before the first sample (nothing to repeat).
+    pub fn next_idle_deadline_ns(&self) -> Option<u64> {
+        let l = self.last.as_ref()?;
+        Some((l.arrival_ns + self.stale_after_ns).max(self.last_stale_pub_ns + self.stale_repeat_ns))
+    }
+
     /// Nothing arrived: a `STALE` estimate when the sensor has been silent for `stale_after_s` (repeated
     /// every `stale_repeat_s`), else `None`.
     pub fn on_idle(&mut self, now_ns: u64) -> Option<StateEstimate> {
@@ -181,6 +188,20 @@ impl EstimatorCore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_idle_deadline_is_when_on_idle_publishes() {
+        let mut c = core();
+        assert_eq!(c.next_idle_deadline_ns(), None, "nothing to repeat before the first sample");
+        c.on_sample(&sample(0, 1_000, 0.0), 1_031 * MS).unwrap();
+        let d = c.next_idle_deadline_ns().unwrap();
+        assert!(c.on_idle(d - 1).is_none(), "nothing before the deadline");
+        assert!(c.on_idle(d).is_some(), "a STALE estimate at the deadline");
+        let d2 = c.next_idle_deadline_ns().unwrap();
+        assert!(d2 > d, "the next deadline is the repeat");
+        assert!(c.on_idle(d2 - 1).is_none());
+        assert!(c.on_idle(d2).is_some());
+    }
     use fkd_common::config::ConfigFile;
     use proptest::prelude::*;
     use std::f64::consts::PI;

@@ -1,6 +1,7 @@
 //! `fkd-estimator`: sensor samples in, state estimates out (event-driven, at the sensor rate).
 
 use std::sync::atomic::Ordering;
+use std::time::Duration;
 
 use clap::Parser;
 use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
@@ -49,8 +50,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             eprintln!("fkd-estimator: warning: {e} ({errors} so far)");
         }
     };
-    // Polling at 0.5 ms: at most 0.5 ms added to the hop, far below the 5 ms sensor period.
-    let poll_ns = 500_000;
+    // Sleeps on the sensor topic's event until a sample is published or on_idle has a STALE estimate due,
+    // at most 100 ms (the shutdown flag is looked at).
     while !stop.load(Ordering::Relaxed) {
         let mut got = false;
         loop {
@@ -83,7 +84,12 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
-        clock.sleep_until(clock.now_ns() + poll_ns);
+        let now = clock.now_ns();
+        let timeout_ns = core.next_idle_deadline_ns().map_or(100_000_000, |d| d.saturating_sub(now)).min(100_000_000);
+        if let Err(err) = sensor.wait(Duration::from_nanos(timeout_ns)) {
+            report(&err);
+            clock.sleep_until(clock.now_ns() + 1_000_000);
+        }
     }
     let s = core.stats();
     eprintln!(

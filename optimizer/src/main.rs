@@ -131,7 +131,6 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut times = SolveTimes::new();
     let (mut errors, mut waits, mut sent) = (0u64, 0u64, 0u64);
     let mut resting = false;
-    let poll_ns = 200_000;
     while !stop.load(Ordering::Relaxed) {
         loop {
             match states.recv() {
@@ -157,7 +156,15 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             commitment.on_queue(&q);
         }
         let Some(origin) = latest.filter(|e| Some(e.seq) != planned_seq) else {
-            clock.sleep_until(clock.now_ns() + poll_ns);
+            // Nothing new: sleep on the state topic's event until the estimator publishes (at most 100 ms: the
+            // shutdown flag).
+            if let Err(e) = states.wait(std::time::Duration::from_millis(100)) {
+                errors += 1;
+                if errors.is_power_of_two() {
+                    eprintln!("fkd-optimizer: warning: {e} ({errors} errors so far)");
+                }
+                clock.sleep_until(clock.now_ns() + 1_000_000);
+            }
             continue;
         };
         planned_seq = Some(origin.seq);

@@ -5,7 +5,8 @@ the Rust estimator takes the samples as if the simulator or a tracking-camera dr
 The ctypes structures below have the memory layout of `common/src/messages.rs` (`#[repr(C)]`, pinned by the
 layout tests there: State 48 bytes, SensorSample 72 bytes, both 8-aligned) and the same iceoryx2 type names;
 the service is opened with the same settings as `common/src/ipc.rs` (`ipc::SENSOR`), otherwise iceoryx2
-refuses to open it.
+refuses to open it. Each sample is followed by a notification on the event service of the same name, which is
+what wakes the estimator.
 
 Conventions (DESIGN.md "Time, frames, units"):
 - times are CLOCK_MONOTONIC nanoseconds (`time.clock_gettime_ns(time.CLOCK_MONOTONIC)`), `t_meas_ns` when
@@ -103,6 +104,17 @@ class SensorPublisher:
                 "other settings or another payload type exists (see common/src/ipc.rs)"
             ) from e
         self.publisher = self.service.publisher_builder().create()
+        # The event service of the same name wakes the estimator (common/src/ipc.rs "Wake-ups"); without the
+        # notification it would only see the sample at its next timeout.
+        self.event = (
+            self.node.service_builder(iox2.ServiceName.new(self.service_name))
+            .event()
+            .max_notifiers(MAX_PUBLISHERS)
+            .max_listeners(MAX_SUBSCRIBERS)
+            .max_nodes(MAX_NODES)
+            .open_or_create()
+        )
+        self.notifier = self.event.notifier_builder().create()
         self.seq = 0
 
     def publish(self, x, y, theta, vx, vy, omega, t_meas_ns=None) -> SensorSample:
@@ -118,6 +130,7 @@ class SensorPublisher:
             state=State(*values),
         )
         self.publisher.send_copy(s)
+        self.notifier.notify()
         self.seq += 1
         return s
 

@@ -1,6 +1,7 @@
 //! `fkd-updater`: control plans in, the executor's control queue out (event-driven on plans).
 
 use std::sync::atomic::Ordering;
+use std::time::Duration;
 
 use clap::Parser;
 use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
@@ -49,8 +50,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             eprintln!("fkd-updater: warning: {e} ({errors} so far)");
         }
     };
-    // Polling at 0.5 ms: at most 0.5 ms added to the plan -> queue hop.
-    let poll_ns = 500_000;
+    // Sleeps on the plan topic's event until a plan is published (at most 100 ms: the shutdown flag).
     while !stop.load(Ordering::Relaxed) {
         loop {
             match plans.recv() {
@@ -69,7 +69,10 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
-        clock.sleep_until(clock.now_ns() + poll_ns);
+        if let Err(e) = plans.wait(Duration::from_millis(100)) {
+            report(&e);
+            clock.sleep_until(clock.now_ns() + 1_000_000);
+        }
     }
     let s = core.stats();
     eprintln!("fkd-updater: stopped: {} plans forwarded, {} dropped", s.forwarded, s.dropped);
