@@ -46,9 +46,12 @@ pub struct FollowConfig {
     pub w_speed: f64,
     pub w_dv: f64,
     pub w_domega: f64,
-    /// Weight on curvature changes between steps (and from ξ's) [m]: the steering the servo sees, whatever
-    /// the speed (an ω change at low speed is a large steering change).
+    /// Weight on curvature changes between steps (and from ξ's) beyond the path's own changes [m]: the
+    /// steering the servo sees, whatever the speed (an ω change at low speed is a large steering change).
     pub w_dkappa: f64,
+    /// Weight on the curvature's second difference κᵢ − 2κᵢ₋₁ + κᵢ₋₂ [m]: steering that reverses from step
+    /// to step (chatter) costs, a steady change of curvature (a ramp into a turn) does not.
+    pub w_ddkappa: f64,
     pub w_reg: f64,
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
@@ -199,6 +202,7 @@ impl OptimizerConfig {
             ("optimizer.follow.w_dv", f.w_dv),
             ("optimizer.follow.w_domega", f.w_domega),
             ("optimizer.follow.w_dkappa", f.w_dkappa),
+            ("optimizer.follow.w_ddkappa", f.w_ddkappa),
             ("optimizer.follow.localizer_back_m", f.localizer_back_m),
             ("optimizer.connect.alpha", c.alpha),
             ("optimizer.connect.w_heading", c.w_heading),

@@ -7,14 +7,18 @@
 //!
 //! ```text
 //! min_u Σᵢ w_pos² ‖(x*ᵢ, y*ᵢ) − (x̂ᵢ, ŷᵢ)‖² + w_head² (θ*ᵢ − θ̂ᵢ)² + w_speed² (v*ᵢ − v̂xᵢ)²
-//!         + w_dv² (vᵢ − vᵢ₋₁)² + w_dω² (ωᵢ − ωᵢ₋₁)² + w_dκ² (κᵢ − κᵢ₋₁)² + w_reg² ‖(pᵢ, qᵢ)‖²
+//!         + w_dv² (vᵢ − vᵢ₋₁)² + w_dω² (ωᵢ − ωᵢ₋₁)² + w_dκ² ((κᵢ − κᵢ₋₁) − (κ*ᵢ − κ*ᵢ₋₁))²
+//!         + w_ddκ² (κᵢ − 2κᵢ₋₁ + κᵢ₋₂)² + w_reg² ‖(pᵢ, qᵢ)‖²
 //! ```
 //!
 //! over the reparametrized controls (see [`crate::nls`]; `v ∈ (v_min, v_max)`, `|ω| < |v| tan δ_max / L`).
 //! The position term is the paper's; the heading term makes the car arrive along the path (not only on it);
 //! the small speed term lets a model that predicts the speed lag (FKD, the oracle) ask for it early; the
 //! smoothness terms (with `v₀, ω₀` = ξ's measured `vx, ω`) damp bang-bang plans the servo and the ESC
-//! cannot follow. Reference headings are unwrapped along the path from ξ's continuous heading, so they never
+//! cannot follow. The curvature term (κ = ω / max(|v|, 0.3), the steering the servo sees) penalizes the plan's
+//! curvature changes *beyond the path's own* (κ*₀ is the path's curvature at ξ's progress): on an arc it damps
+//! steering chatter; where the path's curvature jumps (a figure 8's straight into its circle) the plan may jump
+//! with it, so the term does not pull the car off a path that demands the change. Reference headings are unwrapped along the path from ξ's continuous heading, so they never
 //! jump by 2π.
 //!
 //! **Warm start**: the previous plan's parameters shifted by the elapsed steps
@@ -33,7 +37,7 @@ use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 const KAPPA_MIN_SPEED: f64 = 0.3;
 
 /// Residual rows per step of the following objective.
-const ROWS: usize = 9;
+const ROWS: usize = 10;
 
 /// One reference state: where the car should be after step `i`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -87,6 +91,10 @@ struct FollowObjective<'a> {
     reference: &'a [RefPoint],
     v0: f64,
     w0: f64,
+    /// The path's curvature at ξ's progress (the reference's κ*₀).
+    kappa0_ref: f64,
+    /// The curvature one τ before ξ (from the history): the second difference's κ₋₂.
+    kappa_before: f64,
     cfg: &'a FollowConfig,
 }
 
@@ -102,6 +110,8 @@ impl Objective for FollowObjective<'_> {
         let k = controls.len() - params.len() / 2;
         let (mut vp, mut wp) = (self.v0, self.w0);
         let mut kp = self.w0 / self.v0.abs().max(KAPPA_MIN_SPEED);
+        let mut kp_ref = self.kappa0_ref;
+        let mut kpp = self.kappa_before;
         for (i, ((s, r), u)) in states.iter().zip(self.reference).zip(controls).enumerate() {
             let o = &mut out[ROWS * i..ROWS * (i + 1)];
             o[0] = c.w_position * (r.x - s.x);
@@ -114,8 +124,11 @@ impl Objective for FollowObjective<'_> {
             o[6] = c.w_reg * p;
             o[7] = c.w_reg * q;
             let kappa = u.omega / u.v.abs().max(KAPPA_MIN_SPEED);
-            o[8] = c.w_dkappa * (kappa - kp);
+            o[8] = c.w_dkappa * ((kappa - kp) - (r.kappa - kp_ref));
+            o[9] = c.w_ddkappa * (kappa - 2.0 * kp + kpp);
+            kpp = kp;
             kp = kappa;
+            kp_ref = r.kappa;
             vp = u.v;
             wp = u.omega;
         }
@@ -293,7 +306,16 @@ impl Planner for PathFollower {
             self.cold_start();
         }
         self.engine.set_history(history);
-        let obj = FollowObjective { reference: &self.reference[..total], v0: xi.vx, w0: xi.omega, cfg: &self.cfg };
+        let kappa0_ref = self.path.at(loc.progress).3;
+        let before = history[HISTORY - 2];
+        let obj = FollowObjective {
+            reference: &self.reference[..total],
+            v0: xi.vx,
+            w0: xi.omega,
+            kappa0_ref,
+            kappa_before: before.omega / before.vx.abs().max(KAPPA_MIN_SPEED),
+            cfg: &self.cfg,
+        };
         let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params, &self.solver);
         self.engine.set_committed(&[]);
         let solved = match r {
@@ -352,6 +374,38 @@ mod tests {
         let cfg = OptimizerConfig::defaults();
         let m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
         PathFollower::new(Box::new(m), path, speed, &cfg).unwrap()
+    }
+
+    #[test]
+    fn the_curvature_terms_charge_changes_beyond_the_paths_own_and_reversals() {
+        // A reference whose curvature steps from 0 to 0.5 1/m at step 3: controls that step with it cost
+        // nothing in the relative first-difference row; the same step one step early costs; a plan that
+        // alternates its curvature (chatter) costs in the second-difference row, a steady ramp does not.
+        let mut cfg = OptimizerConfig::defaults().follow;
+        (cfg.w_dkappa, cfg.w_ddkappa) = (1.0, 1.0);
+        let v = 2.0;
+        let kref = |i: usize| if i >= 3 { 0.5 } else { 0.0 };
+        let reference: Vec<RefPoint> = (0..8).map(|i| RefPoint { v, kappa: kref(i), ..Default::default() }).collect();
+        let obj =
+            FollowObjective { reference: &reference, v0: v, w0: 0.0, kappa0_ref: 0.0, kappa_before: 0.0, cfg: &cfg };
+        let rows = |kappas: &[f64]| {
+            let controls: Vec<Control> = kappas.iter().map(|k| Control { v, omega: v * k }).collect();
+            let states = vec![State::default(); controls.len()];
+            let mut out = vec![0.0; ROWS * controls.len()];
+            obj.residuals(&vec![0.0; 2 * controls.len()], &controls, &states, &mut out);
+            let dk: f64 = (0..controls.len()).map(|i| out[ROWS * i + 8].powi(2)).sum();
+            let ddk: f64 = (0..controls.len()).map(|i| out[ROWS * i + 9].powi(2)).sum();
+            (dk, ddk)
+        };
+        let with_path: Vec<f64> = (0..8).map(kref).collect();
+        assert!(rows(&with_path).0 < 1e-12, "{:?}", rows(&with_path));
+        let early: Vec<f64> = (0..8).map(|i| kref(i + 1)).collect();
+        assert!((rows(&early).0 - 2.0 * 0.25).abs() < 1e-9, "{:?}", rows(&early));
+        let ramp: Vec<f64> = (0..8).map(|i| 0.05 * i as f64).collect();
+        let chatter: Vec<f64> = (0..8).map(|i| if i % 2 == 0 { 0.05 } else { -0.05 }).collect();
+        let (r, c) = (rows(&ramp).1, rows(&chatter).1);
+        assert!(r < 0.05 * 0.05 + 1e-12, "a ramp costs only its start: {r}");
+        assert!(c > 20.0 * r, "chatter {c} against a ramp {r}");
     }
 
     /// The car exactly on the path at progress `s`, moving along it at `v`.
