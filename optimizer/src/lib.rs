@@ -26,6 +26,7 @@ pub mod nls;
 pub mod oracle;
 pub mod plan_message;
 pub mod reference;
+pub mod replay;
 pub mod runner;
 
 pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
