@@ -1,6 +1,7 @@
 //! Optim-FKD tools: teleoperation (`fkd-teleop`), recording (`fkd-record`), the latency monitor
 //! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
 
+pub mod bench;
 pub mod calibrate;
 pub mod closed_loop;
 pub mod eval;
