@@ -92,6 +92,8 @@ pub const KEYS: &[&str] = &[
 ];
 
 type Res<T> = Result<T, String>;
+/// Sends one sample over the transport under test.
+type SendFn<T> = Box<dyn Fn(&T) -> Res<()>>;
 
 fn unique_prefix(tag: &str) -> String {
     static N: AtomicU32 = AtomicU32::new(0);
@@ -302,7 +304,7 @@ fn hop<T: Stamped>(t: Transport, n: u64) -> Res<Vec<f64>> {
     let first = lines.next().ok_or("the receiver exited before it was ready")?.map_err(|e| e.to_string())?;
     let addr = first.strip_prefix("ready ").ok_or_else(|| format!("the receiver said {first:?}"))?.to_string();
 
-    let send: Box<dyn Fn(&T) -> Res<()>> = match t {
+    let send: SendFn<T> = match t {
         Transport::Shm => {
             let node = ipc::node("fkd-bench", &addr).map_err(|e| e.to_string())?;
             let p: Pub<T> = Pub::new(&node, &addr, &T::TOPIC).map_err(|e| e.to_string())?;
