@@ -17,7 +17,7 @@ use core::fmt::Debug;
 
 use core::time::Duration;
 
-use iceoryx2::port::listener::Listener;
+use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -259,14 +259,18 @@ impl<T: TopicType> Sub<T> {
     /// Sleeps in the kernel until a publisher notifies this topic or `timeout` passes; returns at once
     /// when a sample is already pending. A wake-up is a hint: [`Sub::recv`] may still find nothing (a
     /// notification of a sample already taken), and a publisher that does not notify is only seen at the
-    /// timeout. Pending notifications are consumed, so the next wait sleeps.
+    /// timeout. Pending notifications are consumed, so the next wait sleeps. A signal (SIGTERM on shutdown)
+    /// ends the wait early like a notification: the caller looks at its shutdown flag.
     pub fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
         let err = |e: &dyn Debug| IpcError::Wait { service: self.service.clone(), reason: format!("{e:?}") };
         let pending = self.subscriber.has_samples().map_err(|e| err(&e))?;
         if pending {
             self.listener.try_wait(|_| {}).map_err(|e| err(&e))?;
         } else {
-            self.listener.timed_wait(|_| {}, timeout).map_err(|e| err(&e))?;
+            match self.listener.timed_wait(|_| {}, timeout) {
+                Ok(_) | Err(ListenerWaitError::InterruptSignal) => {}
+                Err(e) => return Err(err(&e)),
+            }
         }
         Ok(())
     }
