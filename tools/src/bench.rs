@@ -219,6 +219,21 @@ fn ready(addr: &str) -> Res<()> {
     writeln!(out, "ready {addr}").and_then(|_| out.flush()).map_err(|e| e.to_string())
 }
 
+/// Receives datagrams with `recv` until it fails (the silence timeout) or `take` says stop.
+fn datagrams<T: Stamped>(
+    mut recv: impl FnMut(&mut [u8]) -> std::io::Result<usize>,
+    take: &mut impl FnMut(&T, u64) -> bool,
+) {
+    let mut buf = vec![0u8; std::mem::size_of::<T>() + 64];
+    while let Ok(n) = recv(&mut buf) {
+        let now = MonotonicClock::now();
+        match from_bytes::<T>(&buf[..n]) {
+            Some(v) if !take(&v, now) => break,
+            _ => {}
+        }
+    }
+}
+
 fn child_recv<T: Stamped>(t: Transport, target: &str) -> Res<Vec<u64>> {
     let mut hops = Vec::with_capacity(20_000);
     let mut take = |v: &T, now: u64| -> bool {
@@ -255,28 +270,14 @@ fn child_recv<T: Stamped>(t: Transport, target: &str) -> Res<Vec<u64>> {
             let s = std::net::UdpSocket::bind("127.0.0.1:0").map_err(|e| format!("udp bind: {e}"))?;
             s.set_read_timeout(Some(silence)).map_err(|e| e.to_string())?;
             ready(&s.local_addr().map_err(|e| e.to_string())?.to_string())?;
-            let mut buf = vec![0u8; std::mem::size_of::<T>() + 64];
-            while let Ok(n) = s.recv(&mut buf) {
-                let now = MonotonicClock::now();
-                match from_bytes::<T>(&buf[..n]) {
-                    Some(v) if !take(&v, now) => break,
-                    _ => {}
-                }
-            }
+            datagrams::<T>(|b| s.recv(b), &mut take);
         }
         Transport::Uds => {
             let _ = std::fs::remove_file(target);
             let s = std::os::unix::net::UnixDatagram::bind(target).map_err(|e| format!("uds bind {target}: {e}"))?;
             s.set_read_timeout(Some(silence)).map_err(|e| e.to_string())?;
             ready(target)?;
-            let mut buf = vec![0u8; std::mem::size_of::<T>() + 64];
-            while let Ok(n) = s.recv(&mut buf) {
-                let now = MonotonicClock::now();
-                match from_bytes::<T>(&buf[..n]) {
-                    Some(v) if !take(&v, now) => break,
-                    _ => {}
-                }
-            }
+            datagrams::<T>(|b| s.recv(b), &mut take);
             let _ = std::fs::remove_file(target);
         }
     }
