@@ -218,6 +218,31 @@ impl Path {
         (lerp(self.x[i], self.x[j]), lerp(self.y[i], self.y[j]), h, lerp(self.curvature[i], self.curvature[j]))
     }
 
+    /// The point of the path nearest to `(x, y)` in the neighbourhood of progress `s_guess` (laps included):
+    /// a few Newton steps on the along-track offset from there, each at most `max_step_m`, so where a figure
+    /// 8 crosses itself the projection stays on the guess's branch. Smooth in `(x, y)` (a finite-difference
+    /// Jacobian through it sees no jumps). Returns the progress, the signed lateral offset (positive left),
+    /// and the path's heading and curvature there.
+    pub fn project_near(&self, s_guess: f64, x: f64, y: f64, max_step_m: f64) -> Projected {
+        let mut s = s_guess;
+        for _ in 0..3 {
+            let (px, py, h, kappa) = self.at(s);
+            let (sn, cs) = h.sin_cos();
+            let (dx, dy) = (x - px, y - py);
+            let along = dx * cs + dy * sn;
+            let lateral = -dx * sn + dy * cs;
+            // d(along)/ds = -(1 - kappa lateral): the offset moves with the curvature's centre.
+            let d = (1.0 - kappa * lateral).max(0.2);
+            s += (along / d).clamp(-max_step_m, max_step_m);
+            if !self.closed {
+                s = s.clamp(0.0, self.s[self.len() - 1]);
+            }
+        }
+        let (px, py, heading, kappa) = self.at(s);
+        let lateral = -(x - px) * heading.sin() + (y - py) * heading.cos();
+        Projected { progress: s, lateral, heading, kappa }
+    }
+
     /// Points as `(x, y)` pairs (for distances and plots).
     pub fn points(&self) -> Vec<(f64, f64)> {
         self.x.iter().zip(&self.y).map(|(&x, &y)| (x, y)).collect()
@@ -288,6 +313,18 @@ impl Localizer {
         let s = if path.closed { progress.rem_euclid(path.length) } else { progress };
         Located { progress, s, lateral }
     }
+}
+
+/// A point projected on a path ([`Path::project_near`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Projected {
+    /// Progress [m] (laps included, as the guess).
+    pub progress: f64,
+    /// Signed lateral offset [m], positive left of the path.
+    pub lateral: f64,
+    /// The path's heading [rad] and curvature [1/m] at the projection.
+    pub heading: f64,
+    pub kappa: f64,
 }
 
 /// Distance from a point to the segment `a`–`b`.
@@ -420,6 +457,22 @@ mod tests {
         }
         let (x, y, h, _) = p.at(p.length / 4.0);
         assert!(x.abs() < 0.01 && (y - 2.0).abs() < 0.01 && (wrap_angle(h - std::f64::consts::PI)).abs() < 0.02);
+    }
+
+    #[test]
+    fn a_point_projects_on_its_circle_from_a_guess_a_metre_away_and_keeps_its_laps() {
+        // Radius 2 circle: a point at radius 2.3, angle a, projects to progress 2a (+ the guess's laps) with
+        // lateral -0.3 (outside a left turn is right of the path) from a guess 0.8 m off.
+        let p = Path::from_points(&circle(2.0, 400), true, 0.05);
+        for a in [0.3, 1.7, 3.0, 5.5] {
+            let (x, y) = (2.3 * f64::cos(a), 2.3 * f64::sin(a));
+            let laps = 2.0 * p.length;
+            for off in [-0.8, 0.8] {
+                let q = p.project_near(laps + 2.0 * a + off, x, y, 0.5);
+                assert!((q.progress - laps - 2.0 * a).abs() < 0.01, "angle {a}, guess offset {off}: {q:?}");
+                assert!((q.lateral + 0.3).abs() < 0.005 && (q.kappa - 0.5).abs() < 0.01, "{q:?}");
+            }
+        }
     }
 
     #[test]

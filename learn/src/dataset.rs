@@ -114,6 +114,14 @@ impl Window {
         let s = &self.history[HISTORY - 1];
         s.vx.hypot(s.vy)
     }
+
+    /// The largest lateral acceleration over the first second after `t_a` (true states; speed over ground
+    /// times yaw rate, `|v ω|`, the centripetal acceleration of the path driven; windows at `tau_s`) [m/s²]: how near the tires'
+    /// limit the 1 s the model is judged on takes the car.
+    pub fn lateral_accel(&self, tau_s: f64) -> f64 {
+        let n = ((1.0 / tau_s).round() as usize).clamp(1, self.future.len());
+        self.future[..n].iter().map(|s| (s.vx.hypot(s.vy) * s.omega).abs()).fold(0.0, f64::max)
+    }
 }
 
 impl Trajectory {

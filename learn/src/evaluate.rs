@@ -1,6 +1,7 @@
 //! Open-loop evaluation of any [`ForwardModel`] on the validation windows of a data set: each window's 60
 //! executed controls are rolled out from its history (3 s, recurrent for a learned model) and the predicted
-//! states compared with the true ones at 0.5, 1, 2 and 3 s, by speed band (speed over ground at t_a).
+//! states compared with the true ones at 0.5, 1, 2 and 3 s, by speed band (speed over ground at t_a)
+//! and by lateral-acceleration band (the largest |v ω| over the first second: how near the tires' limit).
 //!
 //! This is what `scripts/train` ends with (`fkd-evaluate`): the shipped FKD against the kinematic bicycle and
 //! constant velocity, through the same trait the optimizer uses, so what is measured is what runs.
@@ -10,7 +11,7 @@ use serde::Serialize;
 
 use crate::dataset::{Dataset, HORIZON};
 use crate::model::{ForwardModel, ModelError, HISTORY};
-use crate::train::{horizon_errors, speed_band, HorizonError, BANDS, EVAL_HORIZONS_S};
+use crate::train::{bands_of, horizon_errors, HorizonError, BANDS, EVAL_HORIZONS_S};
 use fkd_common::geometry::wrap_angle;
 
 /// The errors of one model in one band.
@@ -20,7 +21,7 @@ pub struct ModelBand {
     pub horizons: Vec<HorizonError>,
 }
 
-/// One speed band: how many windows, and every model's errors.
+/// One band (of speed or of lateral acceleration): how many windows, and every model's errors.
 #[derive(Debug, Clone, Serialize)]
 pub struct Band {
     pub band: String,
@@ -46,13 +47,13 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
     // errors[model][band] = (position per horizon, heading per horizon)
     type Acc = Vec<(Vec<Vec<f64>>, Vec<Vec<f64>>)>;
     let mut errors: Vec<Acc> =
-        models.iter().map(|_| (0..4).map(|_| (vec![vec![]; 4], vec![vec![]; 4])).collect()).collect();
-    let mut counts = [0usize; 4];
+        models.iter().map(|_| (0..BANDS.len()).map(|_| (vec![vec![]; 4], vec![vec![]; 4])).collect()).collect();
+    let mut counts = [0usize; BANDS.len()];
     let mut histories: Vec<[State; HISTORY]> = Vec::with_capacity(batch);
     let mut pasts: Vec<[Control; HISTORY]> = Vec::with_capacity(batch);
     let mut controls: Vec<Control> = Vec::with_capacity(batch * HORIZON);
     let mut truth: Vec<State> = Vec::with_capacity(batch * HORIZON);
-    let mut bands: Vec<usize> = Vec::with_capacity(batch);
+    let mut bands: Vec<[usize; 3]> = Vec::with_capacity(batch);
     let mut out = vec![State::default(); batch * HORIZON];
     let mut start = 0;
     while start < nw {
@@ -68,10 +69,11 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
             pasts.push(w.past);
             controls.extend_from_slice(&w.controls);
             truth.extend_from_slice(&w.future);
-            let b = speed_band(w.speed());
+            let b = bands_of(&w, tau);
             bands.push(b);
-            counts[0] += 1;
-            counts[b] += 1;
+            for g in b {
+                counts[g] += 1;
+            }
         }
         let out = &mut out[..controls.len()];
         for (m, model) in models.iter_mut().enumerate() {
@@ -79,7 +81,7 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
             for (k, &b) in bands.iter().enumerate() {
                 for (h, &i) in steps.iter().enumerate() {
                     let (p, q) = (&out[k * HORIZON + i], &truth[k * HORIZON + i]);
-                    for g in [0, b] {
+                    for g in b {
                         errors[m][g].0[h].push((p.x - q.x).hypot(p.y - q.y));
                         errors[m][g].1[h].push(wrap_angle(p.theta - q.theta).abs());
                     }
@@ -92,7 +94,7 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
         horizons_s: EVAL_HORIZONS_S.to_vec(),
         validation_trajectories: ds.val.len(),
         validation_windows: nw,
-        bands: (0..4)
+        bands: (0..BANDS.len())
             .map(|g| Band {
                 band: BANDS[g].into(),
                 windows: counts[g],
@@ -113,7 +115,7 @@ impl Evaluation {
     /// A Markdown table: one row per band and model, median position error (and median heading error) per
     /// horizon.
     pub fn markdown(&self) -> String {
-        let mut s = String::from("| speed band | windows | model |");
+        let mut s = String::from("| band | windows | model |");
         for h in &self.horizons_s {
             s += &format!(" {h} s: pos m (heading rad) |");
         }
@@ -177,7 +179,8 @@ mod tests {
         let mut cv = ConstantVelocity { tau_s: tau };
         let e = evaluate(&ds, &mut [&mut bicycle, &mut cv], 7).unwrap();
         assert_eq!(e.bands[0].windows, ds.val_windows.len());
-        assert_eq!(e.bands[1..].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len());
+        assert_eq!(e.bands[1..4].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len(), "speed bands");
+        assert_eq!(e.bands[4..].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len(), "lateral bands");
         let all = &e.bands[0];
         for h in &all.models[0].horizons {
             assert!(h.pos_median_m < 1e-9 && h.heading_median_rad < 1e-9, "{h:?}");

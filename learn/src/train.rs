@@ -940,11 +940,29 @@ pub fn speed_band(v: f64) -> usize {
     }
 }
 
-/// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3.
-pub const BANDS: [&str; 4] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s"];
+/// The lateral-acceleration bands of the evaluation ([`Window::lateral_accel`], the largest over the first
+/// second): 4, 5, 6 (after the speed bands in [`BANDS`]). > 7 m/s² is near the default car's μ g (8.8 m/s²).
+pub fn lateral_band(a: f64) -> usize {
+    if a < 4.0 {
+        4
+    } else if a <= 7.0 {
+        5
+    } else {
+        6
+    }
+}
+
+/// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3, then [`lateral_band`]'s 4, 5, 6. A
+/// window is in "all", one speed band and one lateral-acceleration band.
+pub const BANDS: [&str; 7] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s", "< 4 m/s²", "4-7 m/s²", "> 7 m/s²"];
+
+/// The bands window `w` counts in: all, its speed band, its lateral-acceleration band.
+pub fn bands_of(w: &Window, tau_s: f64) -> [usize; 3] {
+    [0, speed_band(w.speed()), lateral_band(w.lateral_accel(tau_s))]
+}
 
 /// FKD (open-loop recurrent rollouts of `mlp`, e.g. [`Mlp::from_weights`]) and kinematic-bicycle errors on
-/// every validation window of `ds`, by speed band.
+/// every validation window of `ds`, by speed band and by lateral-acceleration band.
 pub fn validation_errors(ds: &Dataset, mlp: &Mlp) -> Result<Vec<BandErrors>> {
     evaluate(ds, mlp, &ValSet::new(ds, 1024))
 }
@@ -955,8 +973,8 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
     let dev = Device::Cpu;
     let mut bicycle = KinematicBicycle::new(tau, 0.324, 0.499);
     let empty = || (vec![Vec::new(); 4], vec![Vec::new(); 4]);
-    let mut fkd_e: Vec<_> = (0..4).map(|_| empty()).collect();
-    let mut bic_e: Vec<_> = (0..4).map(|_| empty()).collect();
+    let mut fkd_e: Vec<_> = (0..BANDS.len()).map(|_| empty()).collect();
+    let mut bic_e: Vec<_> = (0..BANDS.len()).map(|_| empty()).collect();
     let mut w_i = 0;
     for r in &val.batches {
         let pred = rows_rollout(mlp, r, &dev)?.flatten_all()?.to_vec1::<f32>()?;
@@ -966,9 +984,9 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
             let truth = &r.future[b * 360..(b + 1) * 360];
             let fe = errors(&pred[b * 360..(b + 1) * 360], truth, tau);
             let be = bicycle_errors(&mut bicycle, &w, truth, tau);
-            let band = speed_band(w.speed());
+            let bands = bands_of(&w, tau);
             for (acc, e) in [(&mut fkd_e, fe), (&mut bic_e, be)] {
-                for g in [0, band] {
+                for g in bands {
                     for h in 0..4 {
                         acc[g].0[h].push(e.0[h]);
                         acc[g].1[h].push(e.1[h]);
@@ -977,7 +995,7 @@ fn evaluate(ds: &Dataset, mlp: &Mlp, val: &ValSet) -> Result<Vec<BandErrors>> {
             }
         }
     }
-    Ok((0..4)
+    Ok((0..BANDS.len())
         .map(|g| BandErrors {
             band: BANDS[g].into(),
             windows: fkd_e[g].0[0].len(),
@@ -1244,7 +1262,7 @@ mod tests {
         a.fkd.validate().unwrap();
         a.ikd.validate().unwrap();
         assert_eq!((a.fkd.inputs(), a.fkd.outputs(), a.ikd.inputs(), a.ikd.outputs()), (80, 60, 120, 20));
-        assert_eq!(a.summary.validation.len(), 4);
+        assert_eq!(a.summary.validation.len(), BANDS.len(), "all, 3 speed bands, 3 lateral-acceleration bands");
         assert_eq!(a.summary.validation[0].windows, ds.counts.val_windows);
 
         let b = train(&ds, &cfg).unwrap();

@@ -34,10 +34,25 @@ pub struct SolverConfig {
     pub param_clip: f64,
 }
 
-/// `[optimizer.follow]`: path following (paper eq. 7).
+/// `[optimizer.follow] objective`: what the path follower minimizes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FollowObjectiveKind {
+    /// The paper's eq. 7: the distance to a time-indexed reference moving along the path at the requested
+    /// speed (the speed is a promise: where the car cannot corner at it, the plan cuts or slides).
+    Eq7,
+    /// Contouring: the lateral distance to the path (each predicted state projected on it) is the primary
+    /// cost, progress short of the requested speed's is charged lightly, and speed above the requested one
+    /// is charged: the requested speed is a limit, and the car slows for a corner its model says it cannot
+    /// hold.
+    Contouring,
+}
+
+/// `[optimizer.follow]`: path following (paper eq. 7, or contouring).
 #[derive(Debug, Clone, Copy, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FollowConfig {
+    pub objective: FollowObjectiveKind,
     pub horizon_s: f64,
     pub speed_mps: f64,
     pub v_min_mps: f64,
@@ -53,6 +68,12 @@ pub struct FollowConfig {
     /// to step (chatter) costs, a steady change of curvature (a ramp into a turn) does not.
     pub w_ddkappa: f64,
     pub w_reg: f64,
+    /// Contouring: weight on the lateral distance to the path [1/m] (replaces w_position's x, y rows).
+    pub w_contour: f64,
+    /// Contouring: weight on the progress short of the requested speed's [1/m] (the pull forward).
+    pub w_lag: f64,
+    /// Contouring: weight on the predicted speed above the requested one [s/m] (replaces w_speed's row).
+    pub w_overspeed: f64,
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
 }
@@ -108,6 +129,15 @@ pub struct OptimizerConfig {
     pub follow: FollowConfig,
     pub connect: ConnectConfig,
     pub commit: CommitConfig,
+    pub oracle: OracleConfig,
+}
+
+/// `[optimizer.oracle]`: the oracle model (the simulator's dynamics as the optimizer's model).
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OracleConfig {
+    /// Integration rate of the oracle's rollouts [Hz]; `[sim] physics_hz` (the plant's own) when 0.
+    pub physics_hz: f64,
 }
 
 /// A value outside its range, named by its dotted key.
@@ -153,6 +183,13 @@ impl OptimizerConfig {
         const NONNEG: &str = "expected a finite number >= 0";
         let (l, s, f, c) = (&self.limits, &self.solver, &self.follow, &self.connect);
         let m = &self.commit;
+        let o = &self.oracle;
+        check(
+            "optimizer.oracle.physics_hz",
+            o.physics_hz,
+            o.physics_hz >= 0.0 && o.physics_hz <= 1e5,
+            "expected 0 or a rate in Hz",
+        )?;
         check("optimizer.commit.max_steps", m.max_steps as f64, m.max_steps <= MAX_STEPS / 2, "expected 0..=50")?;
         check("optimizer.commit.max_actuation_age_s", m.max_actuation_age_s, m.max_actuation_age_s > 0.0, POS)?;
         check("optimizer.commit.arrival_margin_s", m.arrival_margin_s, m.arrival_margin_s >= 0.0, NONNEG)?;
@@ -192,8 +229,8 @@ impl OptimizerConfig {
         check(
             "optimizer.follow.speed_mps",
             f.speed_mps,
-            f.speed_mps > f.v_min_mps && f.speed_mps < l.v_max_mps,
-            "expected v_min_mps < speed_mps < optimizer.limits.v_max_mps",
+            f.speed_mps > f.v_min_mps && f.speed_mps <= l.v_max_mps,
+            "expected v_min_mps < speed_mps <= optimizer.limits.v_max_mps",
         )?;
         for (key, v) in [
             ("optimizer.follow.w_position", f.w_position),
@@ -203,6 +240,9 @@ impl OptimizerConfig {
             ("optimizer.follow.w_domega", f.w_domega),
             ("optimizer.follow.w_dkappa", f.w_dkappa),
             ("optimizer.follow.w_ddkappa", f.w_ddkappa),
+            ("optimizer.follow.w_contour", f.w_contour),
+            ("optimizer.follow.w_lag", f.w_lag),
+            ("optimizer.follow.w_overspeed", f.w_overspeed),
             ("optimizer.follow.localizer_back_m", f.localizer_back_m),
             ("optimizer.connect.alpha", c.alpha),
             ("optimizer.connect.w_heading", c.w_heading),

@@ -21,6 +21,21 @@
 //! with it, so the term does not pull the car off a path that demands the change. Reference headings are unwrapped along the path from ξ's continuous heading, so they never
 //! jump by 2π.
 //!
+//! **Contouring** (`objective = "contouring"`): eq. 7 makes the requested speed a promise; where the
+//! reference runs away faster than the car can corner, the cheapest plan cuts the corner or slides. With
+//! contouring, each predicted state is projected on the path ([`Path::project_near`], from the previous
+//! state's projection, so it keeps to its branch) and the x, y, heading and speed rows become
+//!
+//! ```text
+//! w_contour² eᵢ² + w_lag² (s*ᵢ − sᵢ)² + w_head² (θ_path(sᵢ) − θ̂ᵢ)² + w_over² max(0, v̂xᵢ − v*ᵢ)²
+//! ```
+//!
+//! (eᵢ the lateral offset, sᵢ the projection's progress, s*ᵢ the time-indexed reference's): the path is
+//! the primary cost, progress short of the requested speed's a light pull forward, speed above it a cost.
+//! A plan slows for a corner when its model predicts that holding the line at speed costs more lateral
+//! error than the progress it gives up; nothing but the model's predictions says where the limit is. The
+//! curvature term then uses the path's curvature at each projection.
+//!
 //! **Warm start**: the previous plan's parameters shifted by the elapsed steps
 //! `k = round((t_origin − t_prev) / τ)`, padded with its last control. **Cold start** (first plan, after
 //! [`Planner::reset`], or `k ≥ n`): the reference speed and `ω = v κ(s)` of the path's curvature.
@@ -29,7 +44,7 @@ use fkd_common::geometry::wrap_angle;
 use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
-use crate::config::{FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+use crate::config::{FollowConfig, FollowObjectiveKind, LimitsConfig, OptimizerConfig, SolverConfig};
 use crate::nls::{shift_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 
@@ -38,6 +53,10 @@ const KAPPA_MIN_SPEED: f64 = 0.3;
 
 /// Residual rows per step of the following objective.
 const ROWS: usize = 10;
+
+/// Contouring: a predicted state is projected on the path by Newton steps of at most this [m] from the last
+/// state's projection (6 m/s is 0.3 m a step at τ = 0.05 s).
+const CONTOUR_MAX_STEP_M: f64 = 0.5;
 
 /// One reference state: where the car should be after step `i`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -89,6 +108,9 @@ pub fn build_reference(path: &Path, progress: f64, theta_car: f64, speed: f64, t
 
 struct FollowObjective<'a> {
     reference: &'a [RefPoint],
+    /// The path and ξ's progress on it (contouring projects each predicted state from there).
+    path: &'a Path,
+    progress0: f64,
     v0: f64,
     w0: f64,
     /// The path's curvature at ξ's progress (the reference's κ*₀).
@@ -112,23 +134,46 @@ impl Objective for FollowObjective<'_> {
         let mut kp = self.w0 / self.v0.abs().max(KAPPA_MIN_SPEED);
         let mut kp_ref = self.kappa0_ref;
         let mut kpp = self.kappa_before;
+        let (mut s_prev, mut prev_xy, mut prev_heading) = (self.progress0, None::<(f64, f64)>, 0.0);
         for (i, ((s, r), u)) in states.iter().zip(self.reference).zip(controls).enumerate() {
             let o = &mut out[ROWS * i..ROWS * (i + 1)];
-            o[0] = c.w_position * (r.x - s.x);
-            o[1] = c.w_position * (r.y - s.y);
-            o[2] = c.w_heading * (r.theta - s.theta);
-            o[3] = c.w_speed * (r.v - s.vx);
+            let kappa_ref = match c.objective {
+                FollowObjectiveKind::Eq7 => {
+                    o[0] = c.w_position * (r.x - s.x);
+                    o[1] = c.w_position * (r.y - s.y);
+                    o[2] = c.w_heading * (r.theta - s.theta);
+                    o[3] = c.w_speed * (r.v - s.vx);
+                    r.kappa
+                }
+                FollowObjectiveKind::Contouring => {
+                    // The guess: the last projection moved by this step's displacement along its tangent.
+                    let guess = match prev_xy {
+                        Some((px, py)) => {
+                            let (sn, cs) = f64::sin_cos(prev_heading);
+                            s_prev + (s.x - px) * cs + (s.y - py) * sn
+                        }
+                        None => s_prev,
+                    };
+                    let q = self.path.project_near(guess, s.x, s.y, CONTOUR_MAX_STEP_M);
+                    (s_prev, prev_xy, prev_heading) = (q.progress, Some((s.x, s.y)), q.heading);
+                    o[0] = c.w_contour * q.lateral;
+                    o[1] = c.w_lag * (r.progress - q.progress);
+                    o[2] = c.w_heading * wrap_angle(q.heading - s.theta);
+                    o[3] = c.w_overspeed * (s.vx - r.v).max(0.0);
+                    q.kappa
+                }
+            };
             o[4] = c.w_dv * (u.v - vp);
             o[5] = c.w_domega * (u.omega - wp);
             let (p, q) = if i >= k { (params[2 * (i - k)], params[2 * (i - k) + 1]) } else { (0.0, 0.0) };
             o[6] = c.w_reg * p;
             o[7] = c.w_reg * q;
             let kappa = u.omega / u.v.abs().max(KAPPA_MIN_SPEED);
-            o[8] = c.w_dkappa * ((kappa - kp) - (r.kappa - kp_ref));
+            o[8] = c.w_dkappa * ((kappa - kp) - (kappa_ref - kp_ref));
             o[9] = c.w_ddkappa * (kappa - 2.0 * kp + kpp);
             kpp = kp;
             kp = kappa;
-            kp_ref = r.kappa;
+            kp_ref = kappa_ref;
             vp = u.v;
             wp = u.omega;
         }
@@ -178,9 +223,9 @@ impl PathFollower {
         solver: SolverConfig,
         limits: LimitsConfig,
     ) -> Result<Self, PlanError> {
-        if !(speed_mps.is_finite() && speed_mps > cfg.v_min_mps && speed_mps < limits.v_max_mps) {
+        if !(speed_mps.is_finite() && speed_mps > cfg.v_min_mps && speed_mps <= limits.v_max_mps) {
             return Err(PlanError::Config(format!(
-                "desired speed {speed_mps} m/s: expected optimizer.follow.v_min_mps ({}) < speed < \
+                "desired speed {speed_mps} m/s: expected optimizer.follow.v_min_mps ({}) < speed <= \
                  optimizer.limits.v_max_mps ({})",
                 cfg.v_min_mps, limits.v_max_mps
             )));
@@ -310,6 +355,8 @@ impl Planner for PathFollower {
         let before = history[HISTORY - 2];
         let obj = FollowObjective {
             reference: &self.reference[..total],
+            path: &self.path,
+            progress0: loc.progress,
             v0: xi.vx,
             w0: xi.omega,
             kappa0_ref,
@@ -386,8 +433,17 @@ mod tests {
         let v = 2.0;
         let kref = |i: usize| if i >= 3 { 0.5 } else { 0.0 };
         let reference: Vec<RefPoint> = (0..8).map(|i| RefPoint { v, kappa: kref(i), ..Default::default() }).collect();
-        let obj =
-            FollowObjective { reference: &reference, v0: v, w0: 0.0, kappa0_ref: 0.0, kappa_before: 0.0, cfg: &cfg };
+        let path = figure8();
+        let obj = FollowObjective {
+            reference: &reference,
+            path: &path,
+            progress0: 0.0,
+            v0: v,
+            w0: 0.0,
+            kappa0_ref: 0.0,
+            kappa_before: 0.0,
+            cfg: &cfg,
+        };
         let rows = |kappas: &[f64]| {
             let controls: Vec<Control> = kappas.iter().map(|k| Control { v, omega: v * k }).collect();
             let states = vec![State::default(); controls.len()];
@@ -406,6 +462,53 @@ mod tests {
         let (r, c) = (rows(&ramp).1, rows(&chatter).1);
         assert!(r < 0.05 * 0.05 + 1e-12, "a ramp costs only its start: {r}");
         assert!(c > 20.0 * r, "chatter {c} against a ramp {r}");
+    }
+
+    #[test]
+    fn contouring_charges_the_distance_from_the_path_not_the_lag_behind_the_reference() {
+        // On a circle of radius 3 m: a reference point 1 m ahead of a state that is on the path costs eq. 7
+        // about 1 m of position error; contouring charges only w_lag times the 1 m of progress. A state 0.3 m
+        // outside the circle costs w_contour times 0.3 whatever its progress; speed counts only above the
+        // requested one.
+        let pts: Vec<(f64, f64)> = (0..600)
+            .map(|k| {
+                let a = 2.0 * std::f64::consts::PI * k as f64 / 600.0;
+                (3.0 * a.cos(), 3.0 * a.sin())
+            })
+            .collect();
+        let path = Path::from_points(&pts, true, 0.05);
+        let mut cfg = OptimizerConfig::defaults().follow;
+        (cfg.w_position, cfg.w_contour, cfg.w_lag, cfg.w_overspeed, cfg.w_heading) = (1.0, 2.0, 0.5, 1.0, 0.0);
+        let v = 2.0;
+        // One step: ξ at progress 1.0, the reference at 2.0.
+        let (rx, ry, rh, rk) = path.at(2.0);
+        let reference = [RefPoint { x: rx, y: ry, theta: rh, v, progress: 2.0, kappa: rk }];
+        let mut rows = |objective, s_at: f64, radius: f64, vx: f64| {
+            cfg.objective = objective;
+            let obj = FollowObjective {
+                reference: &reference,
+                path: &path,
+                progress0: 1.0,
+                v0: v,
+                w0: 0.0,
+                kappa0_ref: rk,
+                kappa_before: rk,
+                cfg: &cfg,
+            };
+            let a = s_at / 3.0;
+            let st = State { x: radius * a.cos(), y: radius * a.sin(), theta: a + 1.5708, vx, vy: 0.0, omega: 0.0 };
+            let mut out = [0.0; ROWS];
+            obj.residuals(&[0.0, 0.0], &[Control { v, omega: v / 3.0 }], &[st], &mut out);
+            out
+        };
+        let e = rows(FollowObjectiveKind::Eq7, 1.0, 3.0, v);
+        assert!((e[0].hypot(e[1]) - 1.0).abs() < 0.03, "eq. 7 charges the 1 m lag as position error: {e:?}");
+        let c = rows(FollowObjectiveKind::Contouring, 1.0, 3.0, v);
+        assert!(c[0].abs() < 1e-3 && (c[1] - 0.5).abs() < 1e-3 && c[3] == 0.0, "{c:?}");
+        let off = rows(FollowObjectiveKind::Contouring, 2.0, 3.3, v);
+        assert!((off[0] + 2.0 * 0.3).abs() < 2e-3 && off[1].abs() < 1e-3, "outside the circle is right of it: {off:?}");
+        assert!((rows(FollowObjectiveKind::Contouring, 2.0, 3.0, v + 1.0)[3] - 1.0).abs() < 1e-12);
+        assert_eq!(rows(FollowObjectiveKind::Contouring, 2.0, 3.0, v - 1.0)[3], 0.0);
     }
 
     /// The car exactly on the path at progress `s`, moving along it at `v`.

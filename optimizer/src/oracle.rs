@@ -106,8 +106,17 @@ impl SimOracle {
     }
 
     /// From `[sim]`, `[executor]` and `[calibration]` of `cfg`.
+    /// `[optimizer.oracle] physics_hz` (when not 0) replaces the plant's integration rate: cheaper rollouts
+    /// for long sweeps (`oracle_rate_changes_predictions_by_millimetres` measures what it changes).
     pub fn from_config(cfg: &ConfigFile, tau_s: f64) -> Result<Self, String> {
-        let template = SimCar::from_config(cfg, tau_s)?;
+        let o: crate::config::OracleConfig = cfg.section("optimizer.oracle").map_err(|e| e.to_string())?;
+        let mut p = SimParams::from_config(cfg).map_err(|e| e.to_string())?;
+        if o.physics_hz > 0.0 {
+            p.physics_hz = o.physics_hz;
+        }
+        let e: ExecutorConfig = cfg.section("executor").map_err(|e| e.to_string())?;
+        let c: Calibration = cfg.section("calibration").map_err(|e| e.to_string())?;
+        let template = SimCar::new(&p, e, c, tau_s);
         Ok(Self { car: template.clone(), template, tau_s })
     }
 }
@@ -150,6 +159,30 @@ impl ForwardModel for SimOracle {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn oracle_rate_changes_predictions_by_millimetres() {
+        // 1 s of hard driving (5 m/s, steering sweeping past the friction limit) at the plant's 1 kHz and at
+        // the cheaper 500 Hz of [optimizer.oracle] physics_hz: the states differ by millimetres (at 250 Hz by
+        // 0.21 m: the tires at the limit are stiff for the integrator).
+        let base = ConfigFile::builtin();
+        let mut fast = base.clone();
+        fast.apply_str("[optimizer.oracle]\nphysics_hz = 500.0\n", "test").unwrap();
+        let s0 = State { vx: 4.0, ..Default::default() };
+        let n = 20;
+        let c: Vec<Control> = (0..n).map(|i| Control { v: 5.0, omega: 5.0 * 1.5 * (0.3 * i as f64).sin() }).collect();
+        let roll = |cfg: &ConfigFile| {
+            let mut o = SimOracle::from_config(cfg, 0.05).unwrap();
+            let mut out = vec![State::default(); n];
+            o.rollout(&[[s0; HISTORY]], &[[Control::default(); HISTORY]], &c, n, &mut out).unwrap();
+            out
+        };
+        let (a, b) = (roll(&base), roll(&fast));
+        let worst = a.iter().zip(&b).map(|(p, q)| (p.x - q.x).hypot(p.y - q.y)).fold(0.0, f64::max);
+        let lateral = a.iter().map(|s| (s.vx * s.omega).abs()).fold(0.0, f64::max);
+        assert!(lateral > 8.0, "the run reaches the friction limit: {lateral} m/s²");
+        assert!(worst < 0.005, "largest position difference {worst} m");
+    }
 
     #[test]
     fn the_oracle_holds_a_steady_circle_and_is_deterministic() {

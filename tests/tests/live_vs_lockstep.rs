@@ -43,7 +43,7 @@ fn live_and_lockstep_runs_of_the_same_case_agree() {
     let cfg = ConfigFile::builtin();
     let task = Task::Follow { path: path.clone(), speed_mps: 2.0 };
     let planner = build_planner(&cfg, &Controller::Optim(ModelKind::Fkd(model.clone())), &task).unwrap();
-    let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
+    let run = run_laps(&cfg, planner, &path, 1, 30.0, None).unwrap();
     let lock: Vec<Pose> = run.trace.truth.iter().map(Pose::from).collect();
 
     let (a, ha, ma) = lap0(&lock, &path);

@@ -5,6 +5,7 @@ use std::path::Path as FsPath;
 
 use fkd_common::config::{Calibration, ConfigFile};
 use fkd_common::geometry::{distance_to_polyline, Localizer, Path};
+use fkd_common::record::{Header, Writer};
 use fkd_executor::core::ExecutorConfig;
 use fkd_optimizer::baselines::ControlLimits;
 use fkd_optimizer::controller::Task;
@@ -70,17 +71,30 @@ pub struct LapRun {
 
 /// Runs `planner` on `path` from the path's start (`[sim] initial_*` are set to it) until `laps` laps are
 /// driven, `max_s` seconds of simulated time have passed, or the car is more than 1 m from the path (a failed
-/// run: it stops there, `aborted`), and measures the laps.
+/// run: it stops there, `aborted`), and measures the laps. With `record`, every stream of the run is also
+/// written to that file in fkd-record's format (on-policy training data: the states the planner's own plans
+/// lead to).
 pub fn run_laps(
     cfg: &ConfigFile,
     planner: Box<dyn Planner>,
     path: &Path,
     laps: usize,
     max_s: f64,
+    record: Option<&FsPath>,
 ) -> Result<LapRun, LockstepError> {
     let mut cfg = cfg.clone();
     start_on_path(&mut cfg, path)?;
-    let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner)?;
+    let start_ns = 1_000_000_000;
+    let mut sys = Lockstep::with_planner(&cfg, start_ns, planner)?;
+    let mut writer = match record {
+        Some(f) => {
+            let writer = format!("fkd-eval {} (lockstep, simulated time)", env!("CARGO_PKG_VERSION"));
+            // No services in the lockstep: the prefix field says so.
+            let header = Header::new(writer, "lockstep".into(), cfg.to_toml(), start_ns);
+            Some(Writer::create(f, &header)?)
+        }
+        None => None,
+    };
     let mut trace = Trace::default();
     let goal = if path.closed { laps as f64 * path.length } else { path.s[path.len() - 1] - 0.05 };
     let mut loc = Localizer::new(1.0, 2.0);
@@ -89,7 +103,7 @@ pub fn run_laps(
     let mut t = 0.0;
     let mut aborted = false;
     while t < max_s && !aborted {
-        sys.run(0.25, &mut trace)?;
+        sys.run(0.25, &mut (&mut trace, &mut writer))?;
         t += 0.25;
         let mut progress = 0.0;
         for g in &trace.truth[seen..] {

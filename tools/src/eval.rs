@@ -205,6 +205,8 @@ pub struct FollowSpec {
     pub jobs: usize,
     /// Ground truth kept in the traces [Hz] (of the sim's `truth_hz`).
     pub trace_hz: f64,
+    /// Record every run's streams (fkd-record's format) into this folder as PATH__CONTROLLER__SPEED.fkdlog.
+    pub record_dir: Option<PathBuf>,
 }
 
 fn stem(p: &FsPath) -> String {
@@ -260,6 +262,7 @@ pub fn follow_one(
     speed: f64,
     laps: usize,
     trace_hz: f64,
+    record: Option<&FsPath>,
 ) -> FollowRun {
     let mut run = FollowRun {
         controller: controller.name().to_string(),
@@ -277,7 +280,7 @@ pub fn follow_one(
     };
     let wall = Instant::now();
     let r: Result<LapRun, LockstepError> = build_planner(cfg, controller, path, speed)
-        .and_then(|p| run_laps(cfg, p, path, laps, max_time_s(path, laps, speed)));
+        .and_then(|p| run_laps(cfg, p, path, laps, max_time_s(path, laps, speed), record));
     run.outcome.wall_seconds = wall.elapsed().as_secs_f64();
     let lr = match r {
         Ok(lr) => lr,
@@ -334,7 +337,8 @@ pub fn follow_all(
     Ok(par_map(&jobs, spec.jobs, |(pi, v, c)| {
         let (file, path) = &paths[*pi];
         let laps = spec.laps_for.iter().find(|(n, _)| n == c.name()).map_or(spec.laps, |&(_, l)| l);
-        let r = follow_one(cfg, c, file, path, *v, laps, spec.trace_hz);
+        let record = spec.record_dir.as_ref().map(|d| d.join(format!("{}__{}__{v}.fkdlog", stem(file), c.name())));
+        let r = follow_one(cfg, c, file, path, *v, laps, spec.trace_hz, record.as_deref());
         progress(&r);
         r
     }))

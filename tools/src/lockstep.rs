@@ -117,6 +117,98 @@ pub trait Sink {
 /// Drops everything.
 impl Sink for () {}
 
+/// Forwards to the sink borrowed.
+impl<S: Sink + ?Sized> Sink for &mut S {
+    fn sensor(&mut self, m: &SensorSample) -> Result<(), RecordError> {
+        (**self).sensor(m)
+    }
+    fn state(&mut self, m: &StateEstimate) -> Result<(), RecordError> {
+        (**self).state(m)
+    }
+    fn plan(&mut self, m: &ControlPlan) -> Result<(), RecordError> {
+        (**self).plan(m)
+    }
+    fn queue(&mut self, m: &ControlQueue) -> Result<(), RecordError> {
+        (**self).queue(m)
+    }
+    fn actuation(&mut self, m: &Actuation) -> Result<(), RecordError> {
+        (**self).actuation(m)
+    }
+    fn telemetry(&mut self, m: &VescTelemetry) -> Result<(), RecordError> {
+        (**self).telemetry(m)
+    }
+    fn truth(&mut self, m: &GroundTruth) -> Result<(), RecordError> {
+        (**self).truth(m)
+    }
+    fn flush(&mut self) -> Result<(), RecordError> {
+        (**self).flush()
+    }
+}
+
+/// Every message to both sinks (an evaluation's trace and a recording of the same run).
+impl<A: Sink, B: Sink> Sink for (A, B) {
+    fn sensor(&mut self, m: &SensorSample) -> Result<(), RecordError> {
+        self.0.sensor(m)?;
+        self.1.sensor(m)
+    }
+    fn state(&mut self, m: &StateEstimate) -> Result<(), RecordError> {
+        self.0.state(m)?;
+        self.1.state(m)
+    }
+    fn plan(&mut self, m: &ControlPlan) -> Result<(), RecordError> {
+        self.0.plan(m)?;
+        self.1.plan(m)
+    }
+    fn queue(&mut self, m: &ControlQueue) -> Result<(), RecordError> {
+        self.0.queue(m)?;
+        self.1.queue(m)
+    }
+    fn actuation(&mut self, m: &Actuation) -> Result<(), RecordError> {
+        self.0.actuation(m)?;
+        self.1.actuation(m)
+    }
+    fn telemetry(&mut self, m: &VescTelemetry) -> Result<(), RecordError> {
+        self.0.telemetry(m)?;
+        self.1.telemetry(m)
+    }
+    fn truth(&mut self, m: &GroundTruth) -> Result<(), RecordError> {
+        self.0.truth(m)?;
+        self.1.truth(m)
+    }
+    fn flush(&mut self) -> Result<(), RecordError> {
+        self.0.flush()?;
+        self.1.flush()
+    }
+}
+
+/// A sink that may be absent (a run recorded only when asked).
+impl<S: Sink> Sink for Option<S> {
+    fn sensor(&mut self, m: &SensorSample) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.sensor(m))
+    }
+    fn state(&mut self, m: &StateEstimate) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.state(m))
+    }
+    fn plan(&mut self, m: &ControlPlan) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.plan(m))
+    }
+    fn queue(&mut self, m: &ControlQueue) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.queue(m))
+    }
+    fn actuation(&mut self, m: &Actuation) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.actuation(m))
+    }
+    fn telemetry(&mut self, m: &VescTelemetry) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.telemetry(m))
+    }
+    fn truth(&mut self, m: &GroundTruth) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.truth(m))
+    }
+    fn flush(&mut self) -> Result<(), RecordError> {
+        self.as_mut().map_or(Ok(()), |s| s.flush())
+    }
+}
+
 /// Records every stream.
 impl Sink for Writer {
     fn sensor(&mut self, m: &SensorSample) -> Result<(), RecordError> {

@@ -30,7 +30,7 @@ fn optim_fkd_follows_the_figure_8_at_2_mps() {
     let path = load_path(&repo().join("paths/figure8.csv")).unwrap();
     let task = Task::Follow { path: path.clone(), speed_mps: 2.0 };
     let planner = build_planner(&cfg, &Controller::Optim(ModelKind::Fkd(model)), &task).unwrap();
-    let run = run_laps(&cfg, planner, &path, 2, 40.0).unwrap();
+    let run = run_laps(&cfg, planner, &path, 2, 40.0, None).unwrap();
     let m = &run.metrics;
     for l in &m.laps {
         eprintln!(

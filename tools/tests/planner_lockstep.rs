@@ -26,7 +26,7 @@ fn pure_pursuit_follows_the_figure8_at_2_mps() {
     let cfg = ConfigFile::builtin();
     let path = figure8();
     let planner = build_planner(&cfg, &Controller::PurePursuit, &path, 2.0).unwrap();
-    let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
+    let run = run_laps(&cfg, planner, &path, 1, 30.0, None).unwrap();
     let m = &run.metrics;
     eprintln!("{m:?}\n{:?}", run.stats.planner);
     assert_eq!(m.laps.len(), 1, "{m:?}");
@@ -159,7 +159,7 @@ fn the_ikd_follower_plans_through_the_lockstep() {
     if model.exists() {
         // The shipped model: a lap of the rounded rectangle at 2 m/s.
         let planner = build_planner(&cfg, &Controller::Ikd(model.clone()), &path, 2.0).unwrap();
-        let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
+        let run = run_laps(&cfg, planner, &path, 1, 30.0, None).unwrap();
         eprintln!("ikd with {}: {:?}", model.display(), run.metrics);
         assert_eq!(run.metrics.laps.len(), 1);
         assert!(!run.metrics.failed);
@@ -172,7 +172,7 @@ fn the_ikd_follower_plans_through_the_lockstep() {
     let w = fkd_learn::onnx_export::random_mlp(&[120, 32, 20], 5);
     fkd_learn::onnx_export::write_onnx(&file, &w, &fkd_learn::onnx_model::ikd_metadata()).unwrap();
     let planner = build_planner(&cfg, &Controller::Ikd(file), &path, 1.0).unwrap();
-    let run = run_laps(&cfg, planner, &path, 1, 2.0).unwrap();
+    let run = run_laps(&cfg, planner, &path, 1, 2.0, None).unwrap();
     let p = run.stats.planner;
     assert_eq!(p.plan_errors, 0, "{:?}", run.last_error);
     assert!(p.forwarded > 50, "{p:?}");
@@ -202,7 +202,7 @@ fn with_a_long_latency_the_committed_controls_keep_the_optimizer_from_weaving() 
         .unwrap();
         let planner =
             build_planner(&cfg, &Controller::Optim(fkd_tools::closed_loop::ModelKind::Bicycle), &path, 2.0).unwrap();
-        let run = run_laps(&cfg, planner, &path, 1, 30.0).unwrap();
+        let run = run_laps(&cfg, planner, &path, 1, 30.0, None).unwrap();
         let p = run.stats.planner;
         eprintln!("commit {enabled}: {:?}\n{p:?}", run.metrics.laps);
         assert_eq!(run.metrics.laps.len(), 1, "{:?}", run.metrics);

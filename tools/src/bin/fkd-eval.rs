@@ -84,6 +84,10 @@ struct FollowArgs {
     /// Rate of the written traces [Hz].
     #[arg(long, default_value_t = 20.0)]
     trace_hz: f64,
+    /// Also record every run's streams in fkd-record's format into DIR/PATH__CONTROLLER__SPEED.fkdlog
+    /// (on-policy training data for fkd-train: the states the controller's own plans lead to).
+    #[arg(long, value_name = "DIR")]
+    record: Option<PathBuf>,
     /// Deployment check: after the runs, say whether the controller is fit to drive: every run completes its
     /// laps, every lap within this Hausdorff distance [m] and ...
     #[arg(long, value_name = "M")]
@@ -200,7 +204,11 @@ fn follow(a: FollowArgs) -> Res<()> {
         laps_for: a.laps_for.clone(),
         jobs: a.common.jobs,
         trace_hz: a.trace_hz,
+        record_dir: a.record.clone(),
     };
+    if let Some(d) = &spec.record_dir {
+        std::fs::create_dir_all(d).map_err(|e| format!("--record {}: {e}", d.display()))?;
+    }
     let tag = a.common.tag.clone().unwrap_or_else(|| "follow".into());
     let wall = Instant::now();
     let total = spec.paths.len() * spec.speeds.len() * spec.controllers.len();

@@ -75,7 +75,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let planner = build_planner(&cfg, &controller, &path, args.speed)?;
     let max_s = args.max_time.unwrap_or(2.0 * args.laps as f64 * path.length / args.speed + 10.0);
     let wall = Instant::now();
-    let run = run_laps(&cfg, planner, &path, args.laps, max_s)?;
+    let run = run_laps(&cfg, planner, &path, args.laps, max_s, None)?;
     let wall_s = wall.elapsed().as_secs_f64();
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("truth.csv"), truth_csv(&run.trace))?;
