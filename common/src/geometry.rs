@@ -243,6 +243,27 @@ impl Path {
         Projected { progress: s, lateral, heading, kappa }
     }
 
+    /// The highest speed at `progress` from which braking at `decel` [m/s²] reaches every point up to
+    /// `preview_m` ahead no faster than its corner speed `sqrt(lat_accel / |κ|)` [m/s] (a path-based speed
+    /// profile from a lateral-acceleration limit: a controller that does not know the tires slows for the
+    /// corners with it). Infinite on a straight.
+    pub fn corner_speed_cap(&self, progress: f64, lat_accel: f64, decel: f64, preview_m: f64) -> f64 {
+        let n = (preview_m / self.step).ceil().max(0.0) as usize;
+        let mut cap = f64::INFINITY;
+        for k in 0..=n {
+            let d = k as f64 * self.step;
+            let s = progress + d;
+            if !self.closed && s > self.s[self.len() - 1] {
+                break;
+            }
+            let kappa = self.at(s).3.abs();
+            if kappa > 1e-9 {
+                cap = cap.min((lat_accel / kappa + 2.0 * decel * d).sqrt());
+            }
+        }
+        cap
+    }
+
     /// Points as `(x, y)` pairs (for distances and plots).
     pub fn points(&self) -> Vec<(f64, f64)> {
         self.x.iter().zip(&self.y).map(|(&x, &y)| (x, y)).collect()
@@ -473,6 +494,23 @@ mod tests {
                 assert!((q.lateral + 0.3).abs() < 0.005 && (q.kappa - 0.5).abs() < 0.01, "{q:?}");
             }
         }
+    }
+
+    #[test]
+    fn the_corner_speed_cap_brakes_ahead_of_a_turn() {
+        // A 5 m straight into a radius-2 circle arc: on the arc the cap is sqrt(a r); 2 m before it, braking
+        // at 4 m/s² allows sqrt(a r + 2 * 4 * 2); beyond the preview nothing binds.
+        let mut pts: Vec<(f64, f64)> = (0..100).map(|i| (-5.0 + 0.05 * i as f64, -2.0)).collect();
+        pts.extend((0..=300).map(|i| {
+            let a = -std::f64::consts::FRAC_PI_2 + std::f64::consts::PI * i as f64 / 300.0;
+            (2.0 * a.cos(), 2.0 * a.sin())
+        }));
+        let p = Path::from_points(&pts, false, 0.05);
+        let arc = p.corner_speed_cap(6.0, 8.0, 4.0, 3.0);
+        assert!((arc - 4.0).abs() < 0.1, "on the arc: {arc}");
+        let before = p.corner_speed_cap(3.0, 8.0, 4.0, 3.0);
+        assert!((before - f64::sqrt(16.0 + 16.0)).abs() < 0.3, "2 m before: {before}");
+        assert!(p.corner_speed_cap(0.5, 8.0, 4.0, 3.0).is_infinite());
     }
 
     #[test]

@@ -309,6 +309,33 @@ pub struct DatasetCounts {
     pub val_hours: f64,
     /// Pieces (or trajectories) too short for one window, dropped.
     pub dropped_short: usize,
+    /// Share of the resampled states (training and validation) whose lateral acceleration |v ω| is < 4,
+    /// 4-7 and > 7 m/s² (the evaluation's lateral bands): how much of the data is near the tires' limit.
+    pub lateral_share: [f64; 3],
+}
+
+/// The lateral-acceleration class of `a` [m/s²]: 0 below 4, 1 in 4-7, 2 above 7 (> 7 is near the default
+/// car's μ g, 8.8 m/s²).
+pub fn lateral_class(a: f64) -> usize {
+    if a < 4.0 {
+        0
+    } else if a <= 7.0 {
+        1
+    } else {
+        2
+    }
+}
+
+/// Shares of the states of `trajectories` in the lateral-acceleration bands < 4, 4-7, > 7 m/s².
+fn lateral_share<'a>(trajectories: impl Iterator<Item = &'a Trajectory>) -> [f64; 3] {
+    let mut n = [0usize; 3];
+    for t in trajectories {
+        for s in &t.states {
+            n[lateral_class((s.vx.hypot(s.vy) * s.omega).abs())] += 1;
+        }
+    }
+    let total = n.iter().sum::<usize>().max(1) as f64;
+    n.map(|k| k as f64 / total)
 }
 
 /// Training and validation trajectories and their windows.
@@ -420,6 +447,7 @@ impl Dataset {
             train_hours: hours(&train),
             val_hours: hours(&val),
             dropped_short,
+            lateral_share: lateral_share(train.iter().chain(&val)),
         };
         Ok(Self { config, train, val, train_windows, val_windows, counts })
     }

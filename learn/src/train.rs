@@ -941,15 +941,9 @@ pub fn speed_band(v: f64) -> usize {
 }
 
 /// The lateral-acceleration bands of the evaluation ([`Window::lateral_accel`], the largest over the first
-/// second): 4, 5, 6 (after the speed bands in [`BANDS`]). > 7 m/s² is near the default car's μ g (8.8 m/s²).
+/// second): 4, 5, 6 (after the speed bands in [`BANDS`]; [`crate::dataset::lateral_class`]).
 pub fn lateral_band(a: f64) -> usize {
-    if a < 4.0 {
-        4
-    } else if a <= 7.0 {
-        5
-    } else {
-        6
-    }
+    4 + crate::dataset::lateral_class(a)
 }
 
 /// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3, then [`lateral_band`]'s 4, 5, 6. A

@@ -42,12 +42,15 @@ pub enum Controller {
     Optim(ModelKind),
     /// The paper's baseline: the learned inverse model (ONNX file) fed the desired states.
     Ikd(PathBuf),
+    /// The IKD fed pure pursuit's desired states from where the car is (the practitioner's IKD).
+    IkdPursuit(PathBuf),
     /// The field's everyday controller.
     PurePursuit,
 }
 
 /// The controller names accepted on command lines and in `[task] controller`.
-pub const CONTROLLER_NAMES: [&str; 5] = ["optim-fkd", "optim-bicycle", "optim-oracle", "ikd", "pure-pursuit"];
+pub const CONTROLLER_NAMES: [&str; 6] =
+    ["optim-fkd", "optim-bicycle", "optim-oracle", "ikd", "ikd-pursuit", "pure-pursuit"];
 
 impl Controller {
     /// From a name of [`CONTROLLER_NAMES`], with the model files to use for the learned ones.
@@ -57,6 +60,7 @@ impl Controller {
             "optim-bicycle" => Controller::Optim(ModelKind::Bicycle),
             "optim-oracle" => Controller::Optim(ModelKind::Oracle),
             "ikd" => Controller::Ikd(ikd_model.to_path_buf()),
+            "ikd-pursuit" => Controller::IkdPursuit(ikd_model.to_path_buf()),
             "pure-pursuit" => Controller::PurePursuit,
             other => {
                 return Err(PlanError::Config(format!(
@@ -73,6 +77,7 @@ impl Controller {
             Controller::Optim(ModelKind::Bicycle) => "optim-bicycle",
             Controller::Optim(ModelKind::Oracle) => "optim-oracle",
             Controller::Ikd(_) => "ikd",
+            Controller::IkdPursuit(_) => "ikd-pursuit",
             Controller::PurePursuit => "pure-pursuit",
         }
     }
@@ -172,6 +177,12 @@ pub fn build_planner(cfg: &ConfigFile, controller: &Controller, task: &Task) -> 
         (Controller::Ikd(model), Task::Follow { path, speed_mps }) => {
             let ic: IkdConfig = section(cfg, "ikd")?;
             Ok(Box::new(IkdFollower::load(model, path.clone(), *speed_mps, ic, limits)?))
+        }
+        (Controller::IkdPursuit(model), Task::Follow { path, speed_mps }) => {
+            let ic: IkdConfig = section(cfg, "ikd")?;
+            let pc: PurePursuitConfig = section(cfg, "pure_pursuit")?;
+            let pp = PurePursuit::new(path.clone(), *speed_mps, pc, limits, tau)?;
+            Ok(Box::new(IkdFollower::load(model, path.clone(), *speed_mps, ic, limits)?.with_pursuit(pp)))
         }
         (c, Task::Reach { .. }) => Err(PlanError::Config(format!(
             "controller `{}` follows paths; reaching a goal needs an optimizer (optim-fkd, optim-bicycle, \

@@ -46,6 +46,7 @@ use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{FollowConfig, FollowObjectiveKind, LimitsConfig, OptimizerConfig, SolverConfig};
 use crate::nls::{shift_params, Engine, Horizon, Mapping, Objective, Solved};
+use crate::reference::path_speed_at;
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 
 /// Curvature of a control or state is ω / max(|v|, this) [m/s] (the executor's `min_speed_for_steer_mps`).
@@ -69,18 +70,6 @@ pub struct RefPoint {
     /// Progress along the path in metres (laps included) and the path's curvature there.
     pub progress: f64,
     pub kappa: f64,
-}
-
-/// The path's speed at arc length `s` (interpolated), when the path has a speed column.
-pub fn path_speed_at(path: &Path, s: f64) -> Option<f64> {
-    let v = path.speed.as_ref()?;
-    let m = v.len();
-    let s = if path.closed { s.rem_euclid(path.length) } else { s.clamp(0.0, path.s[m - 1]) };
-    let f = s / path.step;
-    let i = (f.floor() as usize).min(m - 1);
-    let j = if path.closed { (i + 1) % m } else { (i + 1).min(m - 1) };
-    let t = f - i as f64;
-    Some(v[i] + t * (v[j] - v[i]))
 }
 
 /// The reference x*₁…x*ₙ from progress `progress` (the car's, heading `theta_car`) at `speed` (or the

@@ -107,7 +107,8 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let c = &ds.counts;
     eprintln!(
         "fkd-train: {} file(s): {} trajectories ({:.2} h) -> train {} trajectories, {} windows ({:.2} h); \
-         validation {} trajectories, {} windows ({:.2} h)",
+         validation {} trajectories, {} windows ({:.2} h); lateral acceleration < 4 / 4-7 / > 7 m/s²: \
+         {:.1} / {:.1} / {:.1} % of the states",
         c.files.len(),
         c.trajectories_read,
         c.hours_read,
@@ -116,7 +117,10 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         c.train_hours,
         c.val_trajectories,
         c.val_windows,
-        c.val_hours
+        c.val_hours,
+        100.0 * c.lateral_share[0],
+        100.0 * c.lateral_share[1],
+        100.0 * c.lateral_share[2]
     );
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let t = train(&ds, &tcfg)?;

@@ -6,6 +6,10 @@
 //! `ω = v · curvature`), give the last 10 states and the desired 10 to the IKD (in the frame of ξ, as it was
 //! trained) and plan its 10 controls, clipped to the executor's limits. The predicted states are the desired
 //! ones (what the inverse model claims its controls reach).
+//!
+//! `ikd-pursuit` ([`IkdFollower::with_pursuit`]) is the IKD as practitioners run it: the desired states are
+//! where pure pursuit (with its corner speed cap) would take the car from where it is, so off the path they
+//! lead back onto it, and the IKD corrects pure pursuit's commands for what the car really does.
 
 use std::path::Path as FsPath;
 
@@ -15,6 +19,7 @@ use fkd_learn::model::CHUNK;
 use fkd_learn::onnx_model::OnnxIkd;
 use serde::Deserialize;
 
+use super::pure_pursuit::PurePursuit;
 use super::{check_positive, ControlLimits};
 use crate::reference::reference_states;
 use crate::{check_history, Plan, PlanError, PlanStatus, Planner, HISTORY};
@@ -37,6 +42,10 @@ impl IkdConfig {
 
 pub struct IkdFollower {
     model: OnnxIkd,
+    /// `Some`: the desired states are where pure pursuit would take the car from where it is
+    /// ([`PurePursuit::pursuit_states`], the IKD as practitioners run it); `None`: the paper's, on the path
+    /// from the car's progress.
+    pursuit: Option<PurePursuit>,
     path: Path,
     speed_mps: f64,
     cfg: IkdConfig,
@@ -62,6 +71,7 @@ impl IkdFollower {
         }
         Ok(Self {
             model,
+            pursuit: None,
             path,
             speed_mps,
             cfg,
@@ -82,6 +92,13 @@ impl IkdFollower {
         Self::new(OnnxIkd::load(model_path)?, path, speed_mps, cfg, limits)
     }
 
+    /// Desired states from `pursuit` (on the same path and speed) instead of on the path: the IKD correcting
+    /// pure pursuit's plan to what the car really does.
+    pub fn with_pursuit(mut self, pursuit: PurePursuit) -> Self {
+        self.pursuit = Some(pursuit);
+        self
+    }
+
     /// The desired states of the last plan.
     pub fn desired(&self) -> &[State; CHUNK] {
         &self.desired
@@ -90,7 +107,11 @@ impl IkdFollower {
 
 impl Planner for IkdFollower {
     fn name(&self) -> &str {
-        "ikd"
+        if self.pursuit.is_some() {
+            "ikd-pursuit"
+        } else {
+            "ikd"
+        }
     }
 
     fn tau_s(&self) -> f64 {
@@ -102,7 +123,12 @@ impl Planner for IkdFollower {
         out.clear();
         let xi = history[HISTORY - 1];
         let located = self.localizer.locate(&self.path, xi.x, xi.y, xi.theta);
-        reference_states(&self.path, &located, xi.theta, self.speed_mps, self.model.tau_s(), &mut self.desired);
+        match &self.pursuit {
+            Some(pp) => pp.pursuit_states(located.progress, &xi, &mut self.desired),
+            None => {
+                reference_states(&self.path, &located, xi.theta, self.speed_mps, self.model.tau_s(), &mut self.desired)
+            }
+        }
         let controls = self.model.controls(history, &self.desired)?;
         for c in controls {
             out.controls.push(self.limits.clip(c));

@@ -30,6 +30,12 @@ pub struct PurePursuitConfig {
     /// Localizer search window around the last progress [m].
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
+    /// Speed cap for the corners: at most the speed from which braking at `corner_brake_mps2` keeps the
+    /// lateral acceleration `v² |κ|` of every path point within `corner_preview_m` at this [m/s²] (0: off,
+    /// the paper's pure pursuit at the requested speed).
+    pub lat_accel_max_mps2: f64,
+    pub corner_brake_mps2: f64,
+    pub corner_preview_m: f64,
 }
 
 impl PurePursuitConfig {
@@ -50,7 +56,15 @@ impl PurePursuitConfig {
             )));
         }
         check_positive("pure_pursuit.localizer_back_m", self.localizer_back_m)?;
-        check_positive("pure_pursuit.localizer_ahead_m", self.localizer_ahead_m)
+        check_positive("pure_pursuit.localizer_ahead_m", self.localizer_ahead_m)?;
+        if !(self.lat_accel_max_mps2.is_finite() && self.lat_accel_max_mps2 >= 0.0) {
+            return Err(PlanError::Config(format!(
+                "`pure_pursuit.lat_accel_max_mps2` = {}: expected 0 (off) or a positive number",
+                self.lat_accel_max_mps2
+            )));
+        }
+        check_positive("pure_pursuit.corner_brake_mps2", self.corner_brake_mps2)?;
+        check_positive("pure_pursuit.corner_preview_m", self.corner_preview_m)
     }
 }
 
@@ -108,6 +122,66 @@ impl PurePursuit {
         (self.cfg.lookahead_gain_s * v.abs()).clamp(self.cfg.lookahead_min_m, self.cfg.lookahead_max_m)
     }
 
+    /// The speed to command at `progress`: the requested one, under the corner speed cap when it is on, and
+    /// braking to rest at the end of an open path (`true` once there).
+    pub fn speed_at(&self, progress: f64) -> (f64, bool) {
+        let mut v = self.speed_mps;
+        let c = &self.cfg;
+        if c.lat_accel_max_mps2 > 0.0 {
+            v = v.min(self.path.corner_speed_cap(
+                progress,
+                c.lat_accel_max_mps2,
+                c.corner_brake_mps2,
+                c.corner_preview_m,
+            ));
+        }
+        if !self.path.closed {
+            let remaining = self.path.s[self.path.len() - 1] - progress;
+            if remaining < 0.05 {
+                return (0.0, true);
+            }
+            v = v.min((2.0 * STOP_DECEL_MPS2 * remaining).sqrt());
+        }
+        (v, false)
+    }
+
+    /// The pursuit arc of a car in state `s` at `progress`: its curvature `2 sin α / L` towards the path point
+    /// one lookahead ahead (clipped to the steering's), and the distance to that point.
+    pub fn arc(&self, progress: f64, s: &State) -> (f64, f64) {
+        let l = self.lookahead(s.vx);
+        let (px, py) = self.target(progress, s.x, s.y, l);
+        let (sn, cs) = s.theta.sin_cos();
+        let (dx, dy) = (px - s.x, py - s.y);
+        let (lx, ly) = (cs * dx + sn * dy, -sn * dx + cs * dy);
+        let d = lx.hypot(ly).max(1e-3);
+        let alpha = ly.atan2(lx);
+        ((2.0 * alpha.sin() / d).clamp(-self.limits.kappa_max, self.limits.kappa_max), d)
+    }
+
+    /// Where pure pursuit would take the car: `out.len()` states at τ steps from `s0` (at `progress`), each
+    /// step the kinematic bicycle on the pursuit arc of the state before at [`Self::speed_at`] (its progress
+    /// followed with [`Path::project_near`]). The desired states of the IKD as practitioners run it: they lead
+    /// from where the car is back onto the path, instead of starting on it.
+    pub fn pursuit_states(&self, progress: f64, s0: &State, out: &mut [State]) {
+        let (mut s, mut p) = (*s0, progress);
+        for slot in out.iter_mut() {
+            let (v, _) = self.speed_at(p);
+            let (kappa, _) = self.arc(p, &State { vx: v, ..s });
+            let omega = v * kappa;
+            let mid = s.theta + 0.5 * omega * self.tau_s;
+            s = State {
+                x: s.x + v * mid.cos() * self.tau_s,
+                y: s.y + v * mid.sin() * self.tau_s,
+                theta: s.theta + omega * self.tau_s,
+                vx: v,
+                vy: 0.0,
+                omega,
+            };
+            p = self.path.project_near(p + v * self.tau_s, s.x, s.y, 0.5).progress;
+            *slot = s;
+        }
+    }
+
     /// The first path point ahead of `progress` at least `l` from `(x, y)` (the end of an open path, or the
     /// point `3 l` ahead if none is that far).
     fn target(&self, progress: f64, x: f64, y: f64, l: f64) -> (f64, f64) {
@@ -145,24 +219,11 @@ impl Planner for PurePursuit {
         out.clear();
         let xi = history[HISTORY - 1];
         let located = self.localizer.locate(&self.path, xi.x, xi.y, xi.theta);
-        let mut v = self.speed_mps;
-        if !self.path.closed {
-            let remaining = self.path.s[self.path.len() - 1] - located.s;
-            if remaining < 0.05 {
-                out.status = PlanStatus::Done;
-                v = 0.0;
-            } else {
-                v = v.min((2.0 * STOP_DECEL_MPS2 * remaining).sqrt());
-            }
+        let (v, done) = self.speed_at(located.progress);
+        if done {
+            out.status = PlanStatus::Done;
         }
-        let l = self.lookahead(xi.vx);
-        let (px, py) = self.target(located.progress, xi.x, xi.y, l);
-        let (sn, cs) = xi.theta.sin_cos();
-        let (dx, dy) = (px - xi.x, py - xi.y);
-        let (lx, ly) = (cs * dx + sn * dy, -sn * dx + cs * dy);
-        let d = lx.hypot(ly).max(1e-3);
-        let alpha = ly.atan2(lx);
-        let kappa = (2.0 * alpha.sin() / d).clamp(-self.limits.kappa_max, self.limits.kappa_max);
+        let (kappa, d) = self.arc(located.progress, &xi);
         self.last_lookahead_m = d;
         self.last_curvature = kappa;
         let c = self.limits.clip(Control { v, omega: v * kappa });
@@ -253,6 +314,39 @@ mod tests {
         pp.plan(&hist(State { x: 9.99, ..Default::default() }), 0, &mut plan).unwrap();
         assert_eq!(plan.status, PlanStatus::Done);
         assert_eq!(plan.controls[0].v, 0.0);
+    }
+
+    #[test]
+    fn pursuit_states_lead_from_the_car_back_onto_the_path() {
+        // 0.4 m left of a straight path, heading along it: the states start at the car (one step ahead) and
+        // come back towards y = 0 without crossing far over; the speed is the requested one.
+        let pp = PurePursuit::new(straight(), 2.0, cfg(), ControlLimits::default_car(), 0.05).unwrap();
+        let s0 = State { x: 1.0, y: 0.4, theta: 0.0, vx: 2.0, ..Default::default() };
+        let mut out = [State::default(); 10];
+        pp.pursuit_states(1.0, &s0, &mut out);
+        assert!((out[0].x - 1.1).abs() < 0.01 && (out[0].y - 0.4).abs() < 0.02, "{:?}", out[0]);
+        assert!(out[9].y < 0.25 && out[9].y > -0.1, "{:?}", out[9]);
+        assert!(out.windows(2).all(|w| w[1].x > w[0].x) && out.iter().all(|s| s.vx == 2.0));
+        assert!(out[0].omega < 0.0, "turning right, back to the path: {:?}", out[0]);
+    }
+
+    #[test]
+    fn the_corner_speed_cap_slows_for_a_turn_only_when_on() {
+        // A radius-2 corner of a rounded rectangle at 6 m/s asked: with lat_accel_max 8 m/s² the command is
+        // sqrt(8 * 2) = 4 m/s; off (0, the default), the requested 6.
+        let pts = shapes::rounded_rectangle(6.0, 6.0, 2.0, 0.02);
+        let path = Path::from_points(&pts, true, 0.02);
+        let (x, y, h, k) = (0..1000).map(|i| path.at(0.05 * i as f64)).find(|p| (p.3 - 0.5).abs() < 0.01).unwrap();
+        let s = State { x, y, theta: h, vx: 4.0, omega: 4.0 * k, ..Default::default() };
+        let limits = ControlLimits { v_max_mps: 6.0, ..ControlLimits::default_car() };
+        let mut plan = Plan::new();
+        let mut pp = PurePursuit::new(path.clone(), 6.0, cfg(), limits, 0.05).unwrap();
+        pp.plan(&hist(s), 0, &mut plan).unwrap();
+        assert_eq!(plan.controls[0].v, 6.0);
+        let capped = PurePursuitConfig { lat_accel_max_mps2: 8.0, ..cfg() };
+        let mut pp = PurePursuit::new(path, 6.0, capped, limits, 0.05).unwrap();
+        pp.plan(&hist(s), 0, &mut plan).unwrap();
+        assert!((plan.controls[0].v - 4.0).abs() < 0.05, "{:?}", plan.controls[0]);
     }
 
     #[test]
