@@ -88,3 +88,39 @@ fn fkd_model_follows_the_figure8() {
     );
     assert!(max < 0.3 && mean < 0.1, "max deviation {max}, mean {mean}");
 }
+
+/// Contouring (issue 10): asked for 6 m/s on a 1.5 m circle (the default car holds about sqrt(mu g r) = 3.6
+/// m/s there), the oracle with the contouring objective slows down by itself and stays on the circle; with
+/// eq. 7 the same oracle chases the reference and runs wide. Rollouts at 500 Hz ([optimizer.oracle]
+/// physics_hz) to keep the test short.
+#[test]
+fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
+    let r = 1.5;
+    let pts: Vec<(f64, f64)> = (0..600)
+        .map(|k| {
+            let a = 2.0 * std::f64::consts::PI * k as f64 / 600.0;
+            (r * a.sin(), r - r * a.cos())
+        })
+        .collect();
+    let path = fkd_common::geometry::Path::from_points(&pts, true, 0.05);
+    let drive = |objective: &str| {
+        let mut car = car_at(0.0, 0.0, 0.0);
+        let mut cfg = fkd_common::config::ConfigFile::builtin();
+        let text = format!("[optimizer.oracle]\nphysics_hz = 500.0\n[optimizer.follow]\nobjective = \"{objective}\"\n");
+        cfg.apply_str(&text, "test").unwrap();
+        let ocfg = OptimizerConfig::from_config(&cfg).unwrap();
+        let oracle = SimOracle::from_config(&cfg, TAU).unwrap();
+        let mut f = PathFollower::new(Box::new(oracle), path.clone(), 6.0, &ocfg).unwrap();
+        let tr = run(&mut f, &mut car, (5.0 / TAU) as usize, 2);
+        let (max, mean) = deviation(&tr, &path, (2.0 / TAU) as usize);
+        let late = &tr.states[(2.0 / TAU) as usize..];
+        let v = late.iter().map(|s| s.vx).sum::<f64>() / late.len() as f64;
+        eprintln!("{objective} oracle, 6 m/s asked on r = {r} m, after 2 s: max deviation {max:.3} m, mean {mean:.3} m, speed {v:.2} m/s");
+        (max, mean, v)
+    };
+    let (max, mean, v) = drive("contouring");
+    let (eq7_max, _, _) = drive("eq7");
+    assert!(max < 0.25 && mean < 0.1, "max deviation {max}, mean {mean}");
+    assert!(v < 4.0 && v > 2.5, "mean speed after 2 s {v} m/s: slowed to what the tires hold, not to a crawl");
+    assert!(max < 0.5 * eq7_max, "contouring {max} m against eq. 7 {eq7_max} m");
+}
