@@ -29,7 +29,7 @@ fn fkd_available() -> bool {
 #[test]
 fn quick_follow_writes_every_lap_and_sane_metrics() {
     let out = out_dir("follow");
-    let mut controllers = vec!["pure-pursuit", "ikd", "optim-bicycle"];
+    let mut controllers = vec!["pure-pursuit", "ikd", "ikd-pursuit", "optim-bicycle"];
     if fkd_available() {
         controllers.push("optim-fkd");
     }
@@ -73,6 +73,40 @@ fn quick_follow_writes_every_lap_and_sane_metrics() {
     assert_eq!(csv.lines().count(), 1 + controllers.len());
     let md = std::fs::read_to_string(out.join("follow_summary.md")).unwrap();
     assert!(md.contains("**rounded_rectangle**") && controllers.iter().all(|c| md.contains(c)), "{md}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_recorded_run_is_training_data() {
+    // --record: the lockstep run's streams in fkd-record's format, as fkd-train reads them (on-policy data).
+    let out = out_dir("record");
+    let rec = out.join("rec");
+    let o = out.to_str().unwrap();
+    let r = rec.to_str().unwrap();
+    eval(&[
+        "follow",
+        "--controllers",
+        "pure-pursuit",
+        "--paths",
+        "paths/rounded_rectangle.csv",
+        "--speeds",
+        "2.0",
+        "--laps",
+        "1",
+        "--record",
+        r,
+        "--out",
+        o,
+    ]);
+    let file = rec.join("rounded_rectangle__pure-pursuit__2.fkdlog");
+    let streams = fkd_learn::dataset::read_streams(&file).unwrap();
+    // About 11 s of driving: 200 Hz estimates, 20 Hz actuations.
+    assert!(streams.states.len() > 1500, "{} states", streams.states.len());
+    assert!(streams.actuations.len() > 150, "{} actuations", streams.actuations.len());
+    let top = streams.states.iter().map(|(_, s)| s.vx).fold(0.0, f64::max);
+    assert!((1.8..2.5).contains(&top), "the recorded car drove at about 2 m/s: {top}");
+    let trajectories = fkd_learn::dataset::resample(&streams, "rec", 0.05, 0.1);
+    assert!(trajectories.iter().map(|t| t.len()).sum::<usize>() > 150, "resampled at tau");
     let _ = std::fs::remove_dir_all(&out);
 }
 
