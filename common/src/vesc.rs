@@ -26,13 +26,27 @@ pub const MAX_FRAME: usize = MAX_PAYLOAD + 6;
 pub fn crc16(data: &[u8]) -> u16 {
     let mut crc: u16 = 0;
     for &b in data {
-        crc ^= (b as u16) << 8;
-        for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 { (crc << 1) ^ 0x1021 } else { crc << 1 };
-        }
+        crc = (crc << 8) ^ CRC16_TABLE[((crc >> 8) as u8 ^ b) as usize];
     }
     crc
 }
+
+/// [`crc16`] a byte at a time: the CRC of each byte value.
+const CRC16_TABLE: [u16; 256] = {
+    let mut t = [0u16; 256];
+    let mut i = 0;
+    while i < 256 {
+        let mut crc = (i as u16) << 8;
+        let mut k = 0;
+        while k < 8 {
+            crc = if crc & 0x8000 != 0 { (crc << 1) ^ 0x1021 } else { crc << 1 };
+            k += 1;
+        }
+        t[i] = crc;
+        i += 1;
+    }
+    t
+};
 
 /// Errors of encoding or decoding a payload.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -398,6 +412,11 @@ pub struct FrameDecoder {
     start: usize,
     end: usize,
     stats: DecoderStats,
+    /// The last search past an incomplete header: `(start, end)` of the buffer then. A later start byte
+    /// whose frame already fit in it was found invalid then, and is not checked again (bytes only arrive at
+    /// the end): without this, a stream of announced-but-invalid frames fed a byte at a time made every
+    /// byte cost hundreds of CRCs, slower than a serial port delivers.
+    searched: Option<(usize, usize)>,
 }
 
 impl Default for FrameDecoder {
@@ -412,16 +431,27 @@ enum Candidate {
     Incomplete,
 }
 
-fn candidate(b: &[u8]) -> Candidate {
+/// The header and payload length a frame starting at `b[0]` announces, `Ok(None)` while its header is
+/// incomplete, `Err(())` if it cannot start a frame.
+fn announced(b: &[u8]) -> Result<Option<(usize, usize)>, ()> {
     let (header, len) = match b {
         [0x02, n, ..] => (2, *n as usize),
         [0x03, hi, lo, ..] => (3, ((*hi as usize) << 8) | *lo as usize),
-        [0x02] | [0x03] | [0x03, _] => return Candidate::Incomplete,
-        _ => return Candidate::Invalid,
+        [0x02] | [0x03] | [0x03, _] => return Ok(None),
+        _ => return Err(()),
     };
     if len == 0 || len > MAX_PAYLOAD || (header == 3 && len <= 255) {
-        return Candidate::Invalid;
+        return Err(());
     }
+    Ok(Some((header, len)))
+}
+
+fn candidate(b: &[u8]) -> Candidate {
+    let (header, len) = match announced(b) {
+        Ok(Some(h)) => h,
+        Ok(None) => return Candidate::Incomplete,
+        Err(()) => return Candidate::Invalid,
+    };
     let total = header + len + 3;
     if b.len() < total {
         return Candidate::Incomplete;
@@ -437,7 +467,7 @@ fn candidate(b: &[u8]) -> Candidate {
 
 impl FrameDecoder {
     pub fn new() -> Self {
-        Self { buf: [0; 2 * MAX_FRAME], start: 0, end: 0, stats: DecoderStats::default() }
+        Self { buf: [0; 2 * MAX_FRAME], start: 0, end: 0, stats: DecoderStats::default(), searched: None }
     }
 
     pub fn stats(&self) -> DecoderStats {
@@ -454,6 +484,10 @@ impl FrameDecoder {
         while !data.is_empty() {
             if self.start > 0 {
                 self.buf.copy_within(self.start..self.end, 0);
+                self.searched = match self.searched {
+                    Some((s, e)) if s == self.start => Some((0, e - self.start)),
+                    _ => None,
+                };
                 self.end -= self.start;
                 self.start = 0;
             }
@@ -494,9 +528,21 @@ impl FrameDecoder {
                     self.start += 1;
                 }
                 Candidate::Incomplete => {
-                    // Is there a complete valid frame further on? Then this header is garbage.
+                    // Is there a complete valid frame further on? Then this header is garbage. A frame that
+                    // already fit in the window of the last search from this start was not valid then.
+                    let checked = match self.searched {
+                        Some((s, e)) if s == self.start => e - s,
+                        _ => 0,
+                    };
                     let later = (1..window.len()).find(|&j| {
-                        matches!(window[j], 0x02 | 0x03) && matches!(candidate(&window[j..]), Candidate::Valid { .. })
+                        if !matches!(window[j], 0x02 | 0x03) {
+                            return false;
+                        }
+                        match announced(&window[j..]) {
+                            Ok(Some((header, len))) if j + header + len + 3 <= checked => false,
+                            Ok(Some(_)) => matches!(candidate(&window[j..]), Candidate::Valid { .. }),
+                            _ => false,
+                        }
                     });
                     match later {
                         Some(j) => {
@@ -504,7 +550,10 @@ impl FrameDecoder {
                             self.stats.garbage_bytes += j as u64;
                             self.start += j;
                         }
-                        None => return,
+                        None => {
+                            self.searched = Some((self.start, self.end));
+                            return;
+                        }
                     }
                 }
             }
