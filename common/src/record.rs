@@ -21,6 +21,8 @@ pub const MAGIC: &[u8; 8] = b"FKDLOG\0\x01";
 pub const FORMAT_VERSION: u32 = 1;
 /// Largest encoded message (a `ControlPlan` is about 6.5 kB).
 pub const MAX_RECORD: usize = 16 * 1024;
+/// Largest header (it holds the run's configuration as TOML, a few kB).
+pub const MAX_HEADER: usize = 16 * 1024 * 1024;
 
 /// The streams, with their record tags.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -145,6 +147,17 @@ fn config() -> bincode::config::Configuration {
     bincode::config::standard()
 }
 
+/// The decoding configuration: [`config`] with a limit, so that a damaged length inside a header or message
+/// (a string that claims 2^60 bytes) is an error instead of an allocation of that size (bincode allocates a
+/// string's or vector's whole length before it reads the bytes).
+fn decode_config() -> bincode::config::Configuration<
+    bincode::config::LittleEndian,
+    bincode::config::Varint,
+    bincode::config::Limit<MAX_HEADER>,
+> {
+    config().with_limit::<MAX_HEADER>()
+}
+
 /// Writes a recording. Records are buffered; [`Writer::flush`] pushes them to the file (the recorder does so
 /// several times a second, so a crash loses at most the last fraction of a second).
 pub struct Writer {
@@ -220,7 +233,7 @@ pub struct Cut {
 
 /// Reads a recording record by record.
 pub struct Reader {
-    input: BufReader<File>,
+    input: Box<dyn Read + Send>,
     path: PathBuf,
     header: Header,
     offset: u64,
@@ -231,31 +244,65 @@ pub struct Reader {
 impl Reader {
     pub fn open(path: &Path) -> Result<Self, RecordError> {
         let io = |e: std::io::Error| RecordError::Io { path: path.to_path_buf(), reason: e.to_string() };
-        let mut input = BufReader::with_capacity(256 * 1024, File::open(path).map_err(io)?);
+        let file = File::open(path).map_err(io)?;
+        let size = file.metadata().map_err(io)?.len();
+        Self::from_reader(path, BufReader::with_capacity(256 * 1024, file), Some(size))
+    }
+
+    /// Reads a recording held in memory (`name` names it in messages).
+    pub fn from_bytes(name: &Path, bytes: Vec<u8>) -> Result<Self, RecordError> {
+        let size = bytes.len() as u64;
+        Self::from_reader(name, std::io::Cursor::new(bytes), Some(size))
+    }
+
+    /// Reads a recording from `input` (`name` names it in messages; `size`, when known, bounds the header).
+    pub fn from_reader(
+        name: &Path,
+        mut input: impl Read + Send + 'static,
+        size: Option<u64>,
+    ) -> Result<Self, RecordError> {
+        let path = name;
         let mut magic = [0u8; 8];
         if input.read_exact(&mut magic).is_err() || &magic != MAGIC {
             return Err(RecordError::NotARecording { path: path.to_path_buf() });
         }
         let bad = |reason: String| RecordError::Header { path: path.to_path_buf(), reason };
         let mut len = [0u8; 4];
-        input.read_exact(&mut len).map_err(|e| bad(e.to_string()))?;
+        input.read_exact(&mut len).map_err(|e| bad(format!("cannot read the header length: {e}")))?;
         let len = u32::from_le_bytes(len) as usize;
-        if len > 16 * 1024 * 1024 {
-            return Err(bad(format!("header length {len} is implausible")));
+        if len > MAX_HEADER {
+            return Err(bad(format!("header length {len} is implausible (expected at most {MAX_HEADER} bytes)")));
+        }
+        // Never allocate for a length the file cannot hold (a damaged length field in a short file).
+        if let Some(size) = size {
+            let room = size.saturating_sub(8 + 4 + 4);
+            if len as u64 > room {
+                return Err(bad(format!(
+                    "header length {len} is more than the {room} bytes the file has after it (cut short or damaged)"
+                )));
+            }
         }
         let mut h = vec![0u8; len];
-        input.read_exact(&mut h).map_err(|e| bad(e.to_string()))?;
+        input.read_exact(&mut h).map_err(|e| bad(format!("cannot read the {len}-byte header: {e}")))?;
         let mut crc = [0u8; 4];
-        input.read_exact(&mut crc).map_err(|e| bad(e.to_string()))?;
+        input.read_exact(&mut crc).map_err(|e| bad(format!("cannot read the header CRC: {e}")))?;
         if crc32fast::hash(&h) != u32::from_le_bytes(crc) {
             return Err(bad("CRC mismatch".into()));
         }
-        let (header, _): (Header, usize) = bincode::decode_from_slice(&h, config()).map_err(|e| bad(e.to_string()))?;
+        let (header, _): (Header, usize) =
+            bincode::decode_from_slice(&h, decode_config()).map_err(|e| bad(e.to_string()))?;
         if header.format_version != FORMAT_VERSION {
             return Err(RecordError::Version { path: path.to_path_buf(), found: header.format_version });
         }
         let offset = 8 + 4 + len as u64 + 4;
-        Ok(Self { input, path: path.to_path_buf(), header, offset, cut: None, buf: Vec::with_capacity(MAX_RECORD) })
+        Ok(Self {
+            input: Box::new(input),
+            path: path.to_path_buf(),
+            header,
+            offset,
+            cut: None,
+            buf: Vec::with_capacity(MAX_RECORD),
+        })
     }
 
     pub fn header(&self) -> &Header {
@@ -310,7 +357,7 @@ impl Reader {
             Some(Stream::Queue) => decode(payload).map(|m| Record::Queue(Box::new(m))),
             Some(Stream::Actuation) => decode(payload).map(Record::Actuation),
             Some(Stream::Truth) => decode(payload).map(Record::Truth),
-            None => Err(format!("unknown stream tag {}", head[0])),
+            None => Err(format!("unknown stream tag {} (expected 1 to {})", head[0], Stream::ALL.len())),
         };
         match rec {
             Ok(r) => {
@@ -340,7 +387,7 @@ impl Iterator for Reader {
 }
 
 fn decode<T: Decode<()>>(p: &[u8]) -> Result<T, String> {
-    bincode::decode_from_slice(p, config()).map(|(v, _)| v).map_err(|e| e.to_string())
+    bincode::decode_from_slice(p, decode_config()).map(|(v, _)| v).map_err(|e| e.to_string())
 }
 
 fn read_full(r: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
