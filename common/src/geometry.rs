@@ -22,7 +22,18 @@ pub enum PathError {
     NotClosed { file: String, gap: f64, tol: f64 },
     #[error("{file}: some points have a speed (third column) and others do not")]
     MixedSpeed { file: String },
+    #[error("{file}: resampling step {step} m: expected a positive finite number of metres")]
+    Step { file: String, step: f64 },
+    #[error(
+        "{file}: the path is {length:e} m long; resampled every {step} m that is more than the {MAX_PATH_POINTS} \
+         points a path may have (coordinates in metres expected)"
+    )]
+    TooLong { file: String, length: f64, step: f64 },
 }
+
+/// The most points a resampled path may have (at a 5 cm step, 50 km): a file with huge coordinates is an
+/// error, not an allocation of its length divided by the step.
+pub const MAX_PATH_POINTS: usize = 1_000_000;
 
 /// A path resampled at a fixed arc-length step.
 #[derive(Debug, Clone, PartialEq)]
@@ -67,6 +78,9 @@ impl Path {
 
     /// Parses path CSV text (`name` is used in messages).
     pub fn parse(text: &str, name: &str, step: f64) -> Result<Path, PathError> {
+        if !(step.is_finite() && step > 0.0) {
+            return Err(PathError::Step { file: name.to_string(), step });
+        }
         let mut pts: Vec<(f64, f64, Option<f64>, usize)> = Vec::new();
         let mut closed = false;
         for (i, raw) in text.lines().enumerate() {
@@ -129,6 +143,14 @@ impl Path {
                     line_b: w[1].3,
                 });
             }
+        }
+        let mut length: f64 = pts.windows(2).map(|w| (w[1].0 - w[0].0).hypot(w[1].1 - w[0].1)).sum();
+        if closed {
+            let (f, l) = (pts[0], pts[pts.len() - 1]);
+            length += (l.0 - f.0).hypot(l.1 - f.1);
+        }
+        if !(length.is_finite() && length / step < MAX_PATH_POINTS as f64) {
+            return Err(PathError::TooLong { file: name.to_string(), length, step });
         }
         let xs: Vec<(f64, f64, Option<f64>)> = pts.iter().map(|p| (p.0, p.1, p.2)).collect();
         Ok(Self::resample(&xs, closed, step))
