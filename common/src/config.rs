@@ -210,7 +210,41 @@ pub struct Calibration {
     pub servo_max: f64,
 }
 
+/// A `[calibration]` value that cannot describe a car (the maps would divide by zero, the steering limits
+/// would be an empty or NaN range).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("calibration parameter `{key}` = {value}: expected {expected}")]
+pub struct CalibrationError {
+    pub key: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
 impl Calibration {
+    /// Checks that every value is finite and the maps are invertible, with a servo range inside [0, 1].
+    pub fn validate(&self) -> Result<(), CalibrationError> {
+        let check = |key, value: f64, ok: bool, expected| {
+            if value.is_finite() && ok {
+                Ok(())
+            } else {
+                Err(CalibrationError { key, value, expected })
+            }
+        };
+        check("calibration.wheelbase_m", self.wheelbase_m, self.wheelbase_m > 0.0, "a positive finite length")?;
+        check("calibration.erpm_per_mps", self.erpm_per_mps, self.erpm_per_mps != 0.0, "a finite number, not 0")?;
+        check("calibration.erpm_offset", self.erpm_offset, true, "a finite number")?;
+        check("calibration.servo_per_rad", self.servo_per_rad, self.servo_per_rad != 0.0, "a finite number, not 0")?;
+        check("calibration.servo_offset", self.servo_offset, true, "a finite number")?;
+        check("calibration.servo_min", self.servo_min, (0.0..1.0).contains(&self.servo_min), "a number in [0, 1)")?;
+        check(
+            "calibration.servo_max",
+            self.servo_max,
+            self.servo_max > self.servo_min && self.servo_max <= 1.0,
+            "a number above calibration.servo_min, at most 1",
+        )?;
+        Ok(())
+    }
+
     /// The steering angle [rad] that `servo` positions reach (inverse of the servo map).
     pub fn steer_for_servo(&self, servo: f64) -> f64 {
         (servo - self.servo_offset) / self.servo_per_rad
@@ -253,6 +287,12 @@ mod tests {
         assert_eq!(cal.erpm_per_mps, 5356.0);
         assert!((cal.max_steer() - 0.45 / 0.9015).abs() < 1e-9);
         assert!((cal.steer_for_servo(cal.servo_for_steer(0.2)) - 0.2).abs() < 1e-12);
+        cal.validate().unwrap();
+        let bad = Calibration { wheelbase_m: -0.3, ..cal };
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("`calibration.wheelbase_m` = -0.3") && e.contains("positive"), "{e}");
+        let bad = Calibration { servo_max: f64::NAN, ..cal };
+        assert!(bad.validate().unwrap_err().to_string().contains("`calibration.servo_max` = NaN"));
     }
 
     #[test]
