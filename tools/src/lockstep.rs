@@ -450,6 +450,8 @@ impl Driver {
     pub fn teleop(cfg: &ConfigFile, tau_ns: u64) -> Result<Self, LockstepError> {
         let cal: Calibration = cfg.section("calibration")?;
         let tel: TeleopConfig = cfg.section("teleop")?;
+        tel.validate().map_err(|e| LockstepError::Param(e.to_string()))?;
+        cal.validate().map_err(|e| LockstepError::Param(e.to_string()))?;
         Ok(Driver::Teleop(Box::new(TeleopDriver {
             policy: RandomPolicy::new(tel.random, &cal),
             slots: ((tel.horizon_s / (tau_ns as f64 * 1e-9)).round() as usize).max(1),

@@ -56,6 +56,71 @@ pub struct GamepadConfig {
     pub allow_reverse: bool,
 }
 
+/// A `[teleop]` value that cannot work (the random policy would panic on an empty range, the loop would
+/// never tick).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("teleop parameter `{key}` = {value}: expected {expected}")]
+pub struct TeleopParamError {
+    pub key: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
+impl TeleopConfig {
+    /// Checks every number the loop and the policies use.
+    pub fn validate(&self) -> Result<(), TeleopParamError> {
+        let r = &self.random;
+        let check = |key, value: f64, ok: bool, expected| {
+            if value.is_finite() && ok {
+                Ok(())
+            } else {
+                Err(TeleopParamError { key, value, expected })
+            }
+        };
+        let positive = "a positive finite number";
+        check("teleop.rate_hz", self.rate_hz, self.rate_hz > 0.0, positive)?;
+        check("teleop.horizon_s", self.horizon_s, self.horizon_s > 0.0, positive)?;
+        check("teleop.max_state_age_s", self.max_state_age_s, self.max_state_age_s > 0.0, positive)?;
+        check("teleop.random.v_max_mps", r.v_max_mps, r.v_max_mps >= 0.3, "at least 0.3 (the lowest random speed)")?;
+        check("teleop.random.segment_min_s", r.segment_min_s, r.segment_min_s > 0.0, positive)?;
+        check(
+            "teleop.random.segment_max_s",
+            r.segment_max_s,
+            r.segment_max_s >= r.segment_min_s,
+            "at least teleop.random.segment_min_s",
+        )?;
+        check(
+            "teleop.random.stop_probability",
+            r.stop_probability,
+            (0.0..=1.0).contains(&r.stop_probability),
+            "a probability in [0, 1]",
+        )?;
+        check("teleop.random.accel_min_mps2", r.accel_min_mps2, r.accel_min_mps2 > 0.0, positive)?;
+        check(
+            "teleop.random.accel_max_mps2",
+            r.accel_max_mps2,
+            r.accel_max_mps2 >= r.accel_min_mps2,
+            "at least teleop.random.accel_min_mps2",
+        )?;
+        check("teleop.random.lat_accel_max_mps2", r.lat_accel_max_mps2, r.lat_accel_max_mps2 > 0.0, positive)?;
+        check("teleop.random.curvature_tau_s", r.curvature_tau_s, r.curvature_tau_s > 0.0, positive)?;
+        check("teleop.random.arena_center_x", r.arena_center_x, true, "a finite number")?;
+        check("teleop.random.arena_center_y", r.arena_center_y, true, "a finite number")?;
+        check("teleop.random.arena_half_x", r.arena_half_x, r.arena_half_x > 0.0, positive)?;
+        check("teleop.random.arena_half_y", r.arena_half_y, r.arena_half_y > 0.0, positive)?;
+        check("teleop.random.margin_m", r.margin_m, r.margin_m >= 0.0, "a finite number >= 0")?;
+        check("teleop.random.lookahead_s", r.lookahead_s, r.lookahead_s >= 0.0, "a finite number >= 0")?;
+        check("teleop.random.return_speed_mps", r.return_speed_mps, r.return_speed_mps > 0.0, positive)?;
+        check(
+            "teleop.gamepad.v_max_mps",
+            self.gamepad.v_max_mps,
+            self.gamepad.v_max_mps >= 0.0,
+            "a finite number >= 0",
+        )?;
+        Ok(())
+    }
+}
+
 /// A smooth random driving policy inside a rectangular arena: piecewise targets for speed and curvature,
 /// reached with random acceleration and first-order curvature smoothing, and a return mode that turns the
 /// car back towards the centre before the point `lookahead_s` ahead leaves the arena.
@@ -161,17 +226,70 @@ pub struct PadState {
     pub buttons: [bool; 32],
 }
 
+/// The size of a Linux joystick event (`struct js_event`: u32 time, i16 value, u8 type, u8 number).
+pub const JS_EVENT_SIZE: usize = 8;
+const JS_EVENT_BUTTON: u8 = 0x01;
+const JS_EVENT_AXIS: u8 = 0x02;
+const JS_EVENT_INIT: u8 = 0x80;
+
+/// A joystick event this reader cannot use (it is skipped; the pad state is unchanged).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PadError {
+    #[error("joystick event {event:02x?}: type {kind:#04x}, expected 0x01 (button) or 0x02 (axis), optionally | 0x80 (init)")]
+    UnknownType { event: [u8; JS_EVENT_SIZE], kind: u8 },
+    #[error("joystick event {event:02x?}: {what} {number} is beyond the {count} {what} slots this reader keeps")]
+    Number { event: [u8; JS_EVENT_SIZE], what: &'static str, number: u8, count: usize },
+}
+
 impl PadState {
-    /// Applies one Linux joystick event (`struct js_event`: u32 time, i16 value, u8 type, u8 number).
-    pub fn apply(&mut self, ev: &[u8; 8]) {
+    /// Applies one Linux joystick event (`struct js_event`: u32 time, i16 value, u8 type, u8 number). An
+    /// event of another type, or for an axis or button beyond the ones kept, changes nothing and is an error.
+    pub fn apply(&mut self, ev: &[u8; JS_EVENT_SIZE]) -> Result<(), PadError> {
         let value = i16::from_le_bytes([ev[4], ev[5]]);
-        let kind = ev[6] & !0x80; // JS_EVENT_INIT marks the initial state
+        let kind = ev[6] & !JS_EVENT_INIT; // JS_EVENT_INIT marks the initial state
         let n = ev[7] as usize;
+        let beyond = |what, count| PadError::Number { event: *ev, what, number: ev[7], count };
         match kind {
-            0x01 if n < self.buttons.len() => self.buttons[n] = value != 0,
-            0x02 if n < self.axes.len() => self.axes[n] = (value as f64 / 32767.0).clamp(-1.0, 1.0),
-            _ => {}
+            JS_EVENT_BUTTON => {
+                let b = self.buttons.get_mut(n).ok_or_else(|| beyond("button", 32))?;
+                *b = value != 0;
+            }
+            JS_EVENT_AXIS => {
+                let a = self.axes.get_mut(n).ok_or_else(|| beyond("axis", 16))?;
+                *a = (value as f64 / 32767.0).clamp(-1.0, 1.0);
+            }
+            _ => return Err(PadError::UnknownType { event: *ev, kind: ev[6] }),
         }
+        Ok(())
+    }
+}
+
+/// Splits the bytes read from a joystick device into whole events: a read that ends inside an event keeps
+/// the partial event for the next read, so the stream never slips out of step.
+#[derive(Debug, Clone, Default)]
+pub struct JsEvents {
+    partial: [u8; JS_EVENT_SIZE],
+    have: usize,
+}
+
+impl JsEvents {
+    /// Feeds the bytes of one read; calls `on_event` for every complete event, in order.
+    pub fn feed(&mut self, mut data: &[u8], mut on_event: impl FnMut(&[u8; JS_EVENT_SIZE])) {
+        while !data.is_empty() {
+            let take = (JS_EVENT_SIZE - self.have).min(data.len());
+            self.partial[self.have..self.have + take].copy_from_slice(&data[..take]);
+            self.have += take;
+            data = &data[take..];
+            if self.have == JS_EVENT_SIZE {
+                on_event(&self.partial);
+                self.have = 0;
+            }
+        }
+    }
+
+    /// Bytes of an incomplete event held for the next read.
+    pub fn pending(&self) -> usize {
+        self.have
     }
 }
 
@@ -270,6 +388,89 @@ mod tests {
         }
     }
 
+    fn js_config() -> proptest::test_runner::Config {
+        proptest::test_runner::Config {
+            cases: 300,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x_15_12),
+            failure_persistence: None,
+            ..Default::default()
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(js_config())]
+
+        /// Random bytes from the device in random reads: whole events only, a partial one kept for the next
+        /// read, every event applied or a typed error naming it; axes stay in [-1, 1].
+        #[test]
+        fn random_joystick_bytes_in_random_reads(
+            bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..400),
+            reads in proptest::collection::vec(1usize..20, 1..50),
+        ) {
+            let mut pad = PadState::default();
+            let mut js = JsEvents::default();
+            let mut whole = Vec::new();
+            let mut rest = &bytes[..];
+            for n in reads.iter().cycle() {
+                if rest.is_empty() {
+                    break;
+                }
+                let (now, later) = rest.split_at((*n).min(rest.len()));
+                rest = later;
+                js.feed(now, |ev| {
+                    whole.push(*ev);
+                    if let Err(e) = pad.apply(ev) {
+                        let msg = e.to_string();
+                        assert!(msg.contains("joystick event") && msg.contains(&format!("{:02x?}", ev)), "{msg}");
+                    }
+                });
+            }
+            proptest::prop_assert_eq!(whole.len(), bytes.len() / JS_EVENT_SIZE);
+            proptest::prop_assert_eq!(js.pending(), bytes.len() % JS_EVENT_SIZE);
+            for (k, ev) in whole.iter().enumerate() {
+                proptest::prop_assert_eq!(&ev[..], &bytes[k * JS_EVENT_SIZE..(k + 1) * JS_EVENT_SIZE]);
+            }
+            proptest::prop_assert!(pad.axes.iter().all(|a| (-1.0..=1.0).contains(a)));
+        }
+    }
+
+    #[test]
+    fn joystick_events_split_across_reads_and_bad_events() {
+        let mut pad = PadState::default();
+        let mut js = JsEvents::default();
+        let ev = [1, 0, 0, 0, 0x00, 0x80, 0x02, 0]; // axis 0 at -32768
+        js.feed(&ev[..3], |_| panic!("a partial event"));
+        assert_eq!(js.pending(), 3);
+        let mut n = 0;
+        js.feed(&ev[3..], |e| {
+            pad.apply(e).unwrap();
+            n += 1;
+        });
+        assert_eq!((n, js.pending(), pad.axes[0]), (1, 0, -1.0));
+        let e = pad.apply(&[0, 0, 0, 0, 1, 0, 0x04, 0]).unwrap_err().to_string();
+        assert!(e.contains("type 0x04") && e.contains("expected 0x01 (button) or 0x02 (axis)"), "{e}");
+        let e = pad.apply(&[0, 0, 0, 0, 1, 0, 0x02, 16]).unwrap_err().to_string();
+        assert!(e.contains("axis 16 is beyond the 16 axis slots"), "{e}");
+        assert!(pad.apply(&[0, 0, 0, 0, 1, 0, 0x81, 31]).is_ok() && pad.buttons[31]);
+    }
+
+    #[test]
+    fn bad_teleop_values_are_named() {
+        let c = ConfigFile::builtin();
+        let ok: TeleopConfig = c.section("teleop").unwrap();
+        ok.validate().unwrap();
+        let mut t = ok.clone();
+        t.random.stop_probability = 1.5; // rand's random_bool panics on it
+        let e = t.validate().unwrap_err().to_string();
+        assert!(e.contains("`teleop.random.stop_probability` = 1.5") && e.contains("[0, 1]"), "{e}");
+        let mut t = ok.clone();
+        t.random.segment_max_s = t.random.segment_min_s / 2.0; // an empty range: random_range panics
+        assert!(t.validate().unwrap_err().to_string().contains("segment_max_s"));
+        let mut t = ok;
+        t.rate_hz = f64::NAN;
+        assert!(t.validate().unwrap_err().to_string().contains("`teleop.rate_hz` = NaN"));
+    }
+
     #[test]
     fn gamepad_needs_the_deadman_button() {
         let c = ConfigFile::builtin();
@@ -280,13 +481,13 @@ mod tests {
             let v = value.to_le_bytes();
             [0, 0, 0, 0, v[0], v[1], kind, n]
         };
-        pad.apply(&ev(-32767, 0x02, 1)); // full forward
-        pad.apply(&ev(-16000, 0x02 | 0x80, 3)); // half left (init event)
+        pad.apply(&ev(-32767, 0x02, 1)).unwrap(); // full forward
+        pad.apply(&ev(-16000, 0x02 | 0x80, 3)).unwrap(); // half left (init event)
         assert_eq!(gamepad_control(&pad, &g, &cal), Control::default(), "no deadman: stop");
-        pad.apply(&ev(1, 0x01, 4));
+        pad.apply(&ev(1, 0x01, 4)).unwrap();
         let c = gamepad_control(&pad, &g, &cal);
         assert!((c.v - 2.0).abs() < 1e-9 && c.omega > 0.0, "{c:?}");
-        pad.apply(&ev(0, 0x01, 4));
+        pad.apply(&ev(0, 0x01, 4)).unwrap();
         assert_eq!(gamepad_control(&pad, &g, &cal), Control::default());
     }
 }

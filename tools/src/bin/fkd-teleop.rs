@@ -12,7 +12,9 @@ use fkd_common::config::Calibration;
 use fkd_common::estimate_flags::VALID;
 use fkd_common::ipc::{self, Pub, Sub};
 use fkd_common::{ControlQueue, StateEstimate};
-use fkd_tools::teleop::{constant_queue, gamepad_control, PadState, RandomPolicy, TeleopConfig};
+use fkd_tools::teleop::{
+    constant_queue, gamepad_control, JsEvents, PadState, RandomPolicy, TeleopConfig, JS_EVENT_SIZE,
+};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -53,9 +55,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     }
     let t: TeleopConfig = cfg.section("teleop")?;
     let cal: Calibration = cfg.section("calibration")?;
-    if !(t.rate_hz > 0.0 && t.horizon_s > 0.0 && t.max_state_age_s > 0.0) {
-        return Err("[teleop] rate_hz, horizon_s and max_state_age_s must be > 0".into());
-    }
+    t.validate()?;
+    cal.validate()?;
 
     let stop = shutdown_flag()?;
     let node = ipc::node("fkd-teleop", &prefix)?;
@@ -73,6 +74,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut random = if args.random { Some(RandomPolicy::new(t.random, &cal)) } else { None };
     let pad_cfg = t.gamepad.clone();
     let mut pad = PadState::default();
+    let mut js_events = JsEvents::default();
     let mut device: Option<std::fs::File> = None;
     let mut next_open = 0u64;
 
@@ -117,6 +119,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
                             pad_cfg.device, pad_cfg.deadman_button
                         );
                         pad = PadState::default();
+                        js_events = JsEvents::default();
                         device = Some(f);
                     }
                     Err(e) => {
@@ -130,10 +133,13 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
             let mut lost = false;
             if let Some(f) = device.as_mut() {
-                let mut ev = [0u8; 8];
+                let mut bytes = [0u8; 8 * JS_EVENT_SIZE];
                 loop {
-                    match f.read(&mut ev) {
-                        Ok(8) => pad.apply(&ev),
+                    match f.read(&mut bytes) {
+                        // An event this reader cannot use (another type, a button beyond 32) changes nothing.
+                        Ok(n) if n > 0 => js_events.feed(&bytes[..n], |ev| {
+                            let _ = pad.apply(ev);
+                        }),
                         Ok(_) => break,
                         Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                         Err(e) => {
