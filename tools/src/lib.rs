@@ -6,6 +6,7 @@ pub mod calibrate;
 pub mod closed_loop;
 pub mod eval;
 pub mod export;
+pub mod fuzz;
 pub mod lockstep;
 pub mod mcap_export;
 pub mod metrics;
