@@ -242,6 +242,21 @@ impl Calibration {
             self.servo_max > self.servo_min && self.servo_max <= 1.0,
             "a number above calibration.servo_min, at most 1",
         )?;
+        check(
+            "calibration.servo_offset",
+            self.servo_offset,
+            (self.servo_min..=self.servo_max).contains(&self.servo_offset),
+            "a servo position in [servo_min, servo_max] (straight ahead must be reachable)",
+        )?;
+        // Found by fkd-fuzz: a servo range that steers past pi/2 made tan(max_steer) negative, and the random
+        // teleop policy's clamp(-k, k) panicked.
+        let max = self.max_steer();
+        check(
+            "calibration.servo_per_rad",
+            self.servo_per_rad,
+            max > 0.0 && max < std::f64::consts::FRAC_PI_2,
+            "a servo map under which [servo_min, servo_max] steers less than pi/2 either way",
+        )?;
         Ok(())
     }
 

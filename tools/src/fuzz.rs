@@ -190,8 +190,8 @@ pub fn run(targets: &[String], seconds: f64, seed: u64, mut progress: impl FnMut
 }
 
 fn short_hex(b: &[u8]) -> String {
-    let shown: Vec<String> = b.iter().take(400).map(|x| format!("{x:02x}")).collect();
-    format!("{} bytes: {}{}", b.len(), shown.join(""), if b.len() > 400 { "..." } else { "" })
+    let shown: Vec<String> = b.iter().take(8000).map(|x| format!("{x:02x}")).collect();
+    format!("{} bytes: {}{}", b.len(), shown.join(""), if b.len() > 8000 { "..." } else { "" })
 }
 
 fn short_text(s: &str) -> String {
@@ -304,10 +304,20 @@ impl Target for VescStream {
     fn generate(&mut self, rng: &mut StdRng) {
         self.stream.clear();
         self.want.clear();
+        // Garbage and damaged frames are followed by four 0x55 bytes: without a gap the stream can be
+        // ambiguous, not wrong (a frame cut just before its end byte, followed by a long frame, whose
+        // start byte is 0x03, is a valid frame by its CRC, and the long frame has lost its start byte).
+        // Not zeros: CRC-16 of the payload [0] is 0, so `02 01 00` + zeros + 0x03 is a valid frame too.
         for _ in 0..rng.random_range(0..12) {
             match rng.random_range(0..4) {
-                0 => self.stream.extend(random_bytes(rng, 80)),
-                1 => self.stream.extend(damaged_frame(rng)),
+                0 => {
+                    self.stream.extend(random_bytes(rng, 80));
+                    self.stream.extend([0x55; 4]);
+                }
+                1 => {
+                    self.stream.extend(damaged_frame(rng));
+                    self.stream.extend([0x55; 4]);
+                }
                 _ => {
                     let (f, p) = random_frame(rng);
                     self.stream.extend(f);
