@@ -46,6 +46,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let ex_cfg: ExecutorConfig = cfg.section("executor")?;
     ex_cfg.validate()?;
     let cal: Calibration = cfg.section("calibration")?;
+    cal.validate()?;
 
     let stop = shutdown_flag()?;
 

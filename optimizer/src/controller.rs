@@ -159,6 +159,7 @@ pub fn build_model(cfg: &ConfigFile, kind: &ModelKind) -> Result<Box<dyn Forward
 pub fn build_planner(cfg: &ConfigFile, controller: &Controller, task: &Task) -> Result<Box<dyn Planner>, PlanError> {
     let ex: ExecutorConfig = section(cfg, "executor")?;
     let cal: Calibration = section(cfg, "calibration")?;
+    cal.validate().map_err(|e| PlanError::Config(e.to_string()))?;
     let limits = ControlLimits::new(&ex, &cal);
     let tau = 1.0 / ex.rate_hz;
     match (controller, task) {
