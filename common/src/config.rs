@@ -148,6 +148,25 @@ impl ConfigFile {
         }
     }
 
+    /// `(section, key)` of every value (not table) of the merged configuration, sections dotted
+    /// (`("sim.vehicle", "mu")`), in file order within each table.
+    pub fn leaves(&self) -> Vec<(String, String)> {
+        fn walk(prefix: &str, t: &Table, out: &mut Vec<(String, String)>) {
+            for (k, v) in t {
+                match v {
+                    Value::Table(inner) => {
+                        let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                        walk(&p, inner, out);
+                    }
+                    _ => out.push((prefix.to_string(), k.clone())),
+                }
+            }
+        }
+        let mut out = Vec::new();
+        walk("", &self.table, &mut out);
+        out
+    }
+
     /// The merged configuration as TOML (recorded in log headers).
     pub fn to_toml(&self) -> String {
         toml::to_string(&self.table).unwrap_or_default()
@@ -292,6 +311,14 @@ mod tests {
     }
 
     const BASE: &str = "[demo]\nrate_hz = 20.0\nname = \"a\"\n[other]\nx = 1\n";
+
+    #[test]
+    fn leaves_name_every_value_by_its_section() {
+        let l = ConfigFile::builtin().leaves();
+        assert!(l.contains(&("sim.vehicle".into(), "mu".into())) && l.contains(&("ipc".into(), "prefix".into())));
+        assert!(l.iter().all(|(s, k)| !s.is_empty() && !k.is_empty()), "no top-level values");
+        assert!(!l.iter().any(|(s, k)| s == "sim" && k == "vehicle"), "tables are walked, not listed");
+    }
 
     #[test]
     fn default_config_parses_and_has_the_shared_sections() {

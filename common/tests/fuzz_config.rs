@@ -14,21 +14,7 @@ fn config(cases: u32) -> Config {
 
 /// `(section, key)` of every value of the default configuration.
 fn default_keys() -> Vec<(String, String)> {
-    fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<(String, String)>) {
-        for (k, v) in t {
-            match v {
-                toml::Value::Table(inner) => {
-                    let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
-                    walk(&p, inner, out);
-                }
-                _ => out.push((prefix.to_string(), k.clone())),
-            }
-        }
-    }
-    let t: toml::Table = DEFAULT_TOML.parse().expect("the default parses");
-    let mut out = Vec::new();
-    walk("", &t, &mut out);
-    out
+    ConfigFile::builtin().leaves()
 }
 
 /// Values of every kind, most of them wrong somewhere.

@@ -417,21 +417,7 @@ impl Target for VescPayload {
 // Configuration
 
 fn default_keys() -> Vec<(String, String)> {
-    fn walk(prefix: &str, t: &toml::Table, out: &mut Vec<(String, String)>) {
-        for (k, v) in t {
-            match v {
-                toml::Value::Table(inner) => {
-                    let p = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
-                    walk(&p, inner, out);
-                }
-                _ => out.push((prefix.to_string(), k.clone())),
-            }
-        }
-    }
-    let t: toml::Table = DEFAULT_TOML.parse().unwrap_or_default();
-    let mut out = Vec::new();
-    walk("", &t, &mut out);
-    out
+    ConfigFile::builtin().leaves()
 }
 
 const BAD_VALUES: &[&str] = &[
