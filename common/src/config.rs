@@ -134,6 +134,12 @@ impl ConfigFile {
         })
     }
 
+    /// The error for a value of `key` (dotted) that deserialized but is out of range, naming the file
+    /// that set it.
+    pub fn invalid(&self, key: &str, reason: impl Into<String>) -> ConfigError {
+        ConfigError::Invalid { file: self.origin_of(key), key: key.to_string(), reason: reason.into() }
+    }
+
     /// The file that set `key` (or the nearest table above it), else the base file.
     fn origin_of(&self, key: &str) -> String {
         let mut k = key;

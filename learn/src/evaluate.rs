@@ -9,9 +9,9 @@
 use fkd_common::{Control, State};
 use serde::Serialize;
 
+use crate::bands::{bands_of, horizon_errors, HorizonError, BANDS, EVAL_HORIZONS_S};
 use crate::dataset::{Dataset, HORIZON};
 use crate::model::{ForwardModel, ModelError, HISTORY};
-use crate::train::{bands_of, horizon_errors, HorizonError, BANDS, EVAL_HORIZONS_S};
 use fkd_common::geometry::wrap_angle;
 
 /// The errors of one model in one band.

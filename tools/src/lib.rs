@@ -1,5 +1,6 @@
 //! Optim-FKD tools: teleoperation (`fkd-teleop`), recording (`fkd-record`), the latency monitor
-//! (`fkd-monitor`) and faster-than-real-time data collection (`fkd-collect-fast`).
+//! (`fkd-monitor`), the live view for Foxglove (`fkd-viz`) and faster-than-real-time data collection
+//! (`fkd-collect-fast`).
 
 pub mod bench;
 pub mod calibrate;
@@ -11,4 +12,6 @@ pub mod lockstep;
 pub mod mcap_export;
 pub mod metrics;
 pub mod monitor;
+pub mod taps;
 pub mod teleop;
+pub mod viz;

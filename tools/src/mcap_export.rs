@@ -64,7 +64,8 @@ pub struct Msg {
     pub body: Value,
 }
 
-fn time(t_ns: u64) -> Value {
+/// A Foxglove `Time` (sec, nsec) of a `CLOCK_MONOTONIC` time.
+pub fn time(t_ns: u64) -> Value {
     json!({ "sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000 })
 }
 
@@ -77,7 +78,7 @@ fn control_json(c: &Control) -> Value {
 }
 
 /// A planar pose as foxglove.Pose: position (x, y, 0), orientation the yaw quaternion.
-fn pose(s: &State) -> Value {
+pub fn pose(s: &State) -> Value {
     let (sin, cos) = (0.5 * s.theta).sin_cos();
     json!({
         "position": { "x": s.x, "y": s.y, "z": 0.0 },
@@ -243,6 +244,29 @@ pub fn schema_of(v: &Value) -> Value {
     }
 }
 
+/// One JSON channel: its topic, schema name and JSON Schema (serialized).
+#[derive(Debug, Clone)]
+pub struct ChannelSpec {
+    pub topic: &'static str,
+    pub schema: &'static str,
+    pub schema_json: Vec<u8>,
+}
+
+/// The JSON Schema (titled `schema`, serialized) of messages shaped like `example`.
+pub fn json_schema(schema: &str, example: &Value) -> Vec<u8> {
+    let mut s = schema_of(example);
+    s["title"] = json!(schema);
+    serde_json::to_vec(&s).expect("a JSON value serializes")
+}
+
+/// The channels the records of `stream` are written to (as [`messages`] makes them), with their schemas.
+pub fn channels(stream: Stream) -> Vec<ChannelSpec> {
+    messages(&prototype(stream))
+        .into_iter()
+        .map(|m| ChannelSpec { topic: m.topic, schema: m.schema, schema_json: json_schema(m.schema, &m.body) })
+        .collect()
+}
+
 /// Writes records to an MCAP file, registering a stream's channels at its first record.
 pub struct McapWriter {
     path: PathBuf,
@@ -277,11 +301,8 @@ impl McapWriter {
     }
 
     fn register(&mut self, stream: Stream) -> Result<(), McapExportError> {
-        for m in messages(&prototype(stream)) {
-            let mut schema = schema_of(&m.body);
-            schema["title"] = json!(m.schema);
-            let schema = serde_json::to_vec(&schema).expect("a JSON value serializes");
-            let sid = self.w.add_schema(m.schema, "jsonschema", &schema).map_err(|e| mcap_err(&self.path, e))?;
+        for m in channels(stream) {
+            let sid = self.w.add_schema(m.schema, "jsonschema", &m.schema_json).map_err(|e| mcap_err(&self.path, e))?;
             let meta = BTreeMap::from([("fkd.stream".to_string(), stream.name().to_string())]);
             let cid = self.w.add_channel(sid, m.topic, "json", &meta).map_err(|e| mcap_err(&self.path, e))?;
             self.channels.insert(m.topic, cid);

@@ -154,6 +154,18 @@ pub struct Nominal {
     pub executor_hz: f64,
 }
 
+impl Nominal {
+    /// The configured sensor rate (`[sim] sensor_hz`) and executor rate (`[executor] rate_hz`).
+    pub fn from_config(cfg: &fkd_common::config::ConfigFile) -> Result<Self, fkd_common::config::ConfigError> {
+        let sim: toml::Table = cfg.section("sim")?;
+        let ex: toml::Table = cfg.section("executor")?;
+        Ok(Nominal {
+            sensor_hz: sim.get("sensor_hz").and_then(|v| v.as_float()).unwrap_or(200.0),
+            executor_hz: ex.get("rate_hz").and_then(|v| v.as_float()).unwrap_or(20.0),
+        })
+    }
+}
+
 const MS: f64 = 1e-6;
 
 fn lat_ms(later: u64, earlier: u64) -> f64 {
@@ -219,6 +231,20 @@ impl MonitorCore {
     }
     pub fn on_truth(&mut self, _m: &GroundTruth, now: u64) {
         self.truth.push(now, 0.0);
+    }
+
+    /// Takes any message of the system (what [`crate::taps::Taps::drain`] hands out).
+    pub fn on_record(&mut self, rec: &fkd_common::record::Record, now: u64) {
+        use fkd_common::record::Record;
+        match rec {
+            Record::Sensor(m) => self.on_sensor(m, now),
+            Record::Telemetry(m) => self.on_telemetry(m, now),
+            Record::State(m) => self.on_state(m, now),
+            Record::Plan(m) => self.on_plan(m, now),
+            Record::Queue(m) => self.on_queue(m, now),
+            Record::Actuation(m) => self.on_actuation(m, now),
+            Record::Truth(m) => self.on_truth(m, now),
+        }
     }
 
     /// The report at `now`, with the node lists supplied by the caller.

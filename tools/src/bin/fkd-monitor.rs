@@ -9,11 +9,9 @@ use std::time::Duration;
 use clap::Parser;
 use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
-use fkd_common::ipc::{self, Sub};
-use fkd_common::*;
+use fkd_common::ipc;
 use fkd_tools::monitor::{MonitorCore, Nominal, Report};
-use iceoryx2::node::{NodeState, NodeView};
-use iceoryx2::prelude::*;
+use fkd_tools::taps::{nodes, Taps};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -51,88 +49,16 @@ fn main() {
     }
 }
 
-struct Subs {
-    sensor: Sub<SensorSample>,
-    telemetry: Sub<VescTelemetry>,
-    state: Sub<StateEstimate>,
-    plan: Sub<ControlPlan>,
-    queue: Sub<ControlQueue>,
-    actuation: Sub<Actuation>,
-    truth: Sub<GroundTruth>,
-}
-
-impl Subs {
-    fn poll(&self, m: &mut MonitorCore, now: u64) -> Result<(), ipc::IpcError> {
-        while let Some(x) = self.sensor.recv()? {
-            m.on_sensor(&x, now);
-        }
-        while let Some(x) = self.telemetry.recv()? {
-            m.on_telemetry(&x, now);
-        }
-        while let Some(x) = self.state.recv()? {
-            m.on_state(&x, now);
-        }
-        while let Some(x) = self.plan.recv()? {
-            m.on_plan(&x, now);
-        }
-        while let Some(x) = self.queue.recv()? {
-            m.on_queue(&x, now);
-        }
-        while let Some(x) = self.actuation.recv()? {
-            m.on_actuation(&x, now);
-        }
-        while let Some(x) = self.truth.recv()? {
-            m.on_truth(&x, now);
-        }
-        Ok(())
-    }
-}
-
-/// The nodes of this system (`name@prefix`), alive and dead.
-fn nodes(prefix: &str) -> (Vec<String>, Vec<String>) {
-    let suffix = format!("@{prefix}");
-    let (mut alive, mut dead) = (Vec::new(), Vec::new());
-    let _ = iceoryx2::node::Node::<iceoryx2::service::ipc::Service>::list(Config::global_config(), |state| {
-        let (name, list) = match &state {
-            NodeState::Alive(v) => (v.details().as_ref().map(|d| d.name().to_string()), &mut alive),
-            NodeState::Dead(v) => (v.details().as_ref().map(|d| d.name().to_string()), &mut dead),
-            _ => return CallbackProgression::Continue,
-        };
-        if let Some(n) = name.filter(|n| n.ends_with(&suffix) && !n.starts_with("fkd-monitor")) {
-            list.push(n.trim_end_matches(&suffix).to_string());
-        }
-        CallbackProgression::Continue
-    });
-    alive.sort();
-    dead.sort();
-    (alive, dead)
-}
-
 fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let (cfg, prefix) = args.sys.load()?;
-    let sim: toml::Table = cfg.section("sim")?;
-    let ex: toml::Table = cfg.section("executor")?;
-    let nominal = Nominal {
-        sensor_hz: sim.get("sensor_hz").and_then(|v| v.as_float()).unwrap_or(200.0),
-        executor_hz: ex.get("rate_hz").and_then(|v| v.as_float()).unwrap_or(20.0),
-    };
+    let nominal = Nominal::from_config(&cfg)?;
     if !(args.window > 0.0 && args.period > 0.0) {
         return Err("--window and --period must be > 0".into());
     }
     let stop = shutdown_flag()?;
     let p = prefix.as_str();
     let node = ipc::node("fkd-monitor", p)?;
-    let subs = Subs {
-        sensor: Sub::observer(&node, p, &ipc::SENSOR)?,
-        telemetry: Sub::observer(&node, p, &ipc::TELEMETRY)?,
-        state: Sub::observer(&node, p, &ipc::STATE)?,
-        plan: Sub::observer(&node, p, &ipc::PLAN)?,
-        queue: Sub::observer(&node, p, &ipc::QUEUE)?,
-        actuation: Sub::observer(&node, p, &ipc::ACTUATION)?,
-        truth: Sub::observer(&node, p, &ipc::TRUTH)?,
-    };
-    // The state service replays its history to a new subscriber: skip it, it is not live traffic.
-    while subs.state.recv()?.is_some() {}
+    let taps = Taps::open(&node, p)?;
     let mut core = MonitorCore::new(args.window, nominal);
     let clock = MonotonicClock;
     let start = clock.now_ns();
@@ -146,10 +72,10 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         if end.is_some_and(|e| now >= e) {
             break;
         }
-        subs.poll(&mut core, now)?;
+        taps.drain(|rec| core.on_record(&rec, now))?;
         if now >= next_report {
             next_report += period;
-            let (alive, dead) = nodes(p);
+            let (alive, dead) = nodes(p, "fkd-monitor");
             let report = core.report(now, alive, dead);
             match tui.as_mut() {
                 None => {
