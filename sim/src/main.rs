@@ -3,7 +3,8 @@
 
 use std::io::Write;
 use std::path::PathBuf;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use clap::Parser;
 use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
@@ -23,7 +24,9 @@ use fkd_sim::SimParams;
 executor at --serial-link as if it were /dev/ttyACM0), publishes pose + body-twist measurements on the \
 <prefix>/sensor service the way a tracking camera driver would (stamped at measurement, delivered after the \
 configured latency, with noise), and publishes ground truth on <prefix>/truth (evaluation only). \
-Vehicle parameters come from [sim] of config/default.toml, overridden by --config files."
+Vehicle parameters come from [sim] of config/default.toml, overridden by --config files. \
+Fault injection (scripts/chaos): SIGUSR1 pauses the sensor stream (the samples measured meanwhile are lost, as in \
+a tracking-camera dropout; the plant, the VESC and the ground truth go on), SIGUSR2 resumes it."
 )]
 struct Args {
     /// Create a symlink at PATH to the pseudo-terminal (e.g. /tmp/fkd-vesc), replacing a stale link.
@@ -56,6 +59,14 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     }
 
     let stop = shutdown_flag()?;
+    // Fault injection: SIGUSR1 pauses the sensor stream, SIGUSR2 resumes it (each sets its flag; the loop
+    // takes them, the pause first, so a pause and a resume that both arrived within one tick end resumed).
+    let pause_req = Arc::new(AtomicBool::new(false));
+    let resume_req = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGUSR1, Arc::clone(&pause_req))?;
+    signal_hook::flag::register(signal_hook::consts::SIGUSR2, Arc::clone(&resume_req))?;
+    let mut sensor_paused = false;
+    let mut withheld = 0u64;
 
     let mut pty = PtyLink::open(args.serial_link.as_deref())?;
     let node = ipc::node("fkd-sim", &prefix)?;
@@ -164,8 +175,19 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
                 );
             }
         });
+        if pause_req.swap(false, Ordering::Relaxed) && !sensor_paused {
+            sensor_paused = true;
+            withheld = 0;
+            eprintln!("fkd-sim: SIGUSR1: sensor stream paused (SIGUSR2 resumes it)");
+        }
+        if resume_req.swap(false, Ordering::Relaxed) && sensor_paused {
+            sensor_paused = false;
+            eprintln!("fkd-sim: SIGUSR2: sensor stream resumed; {withheld} samples were not published");
+        }
         while let Some(sample) = world.pop_sensor(now) {
-            if let Err(e) = sensor_pub.send(&sample) {
+            if sensor_paused {
+                withheld += 1;
+            } else if let Err(e) = sensor_pub.send(&sample) {
                 pub_err = Some(e);
             }
         }
