@@ -125,9 +125,10 @@ impl Commitment {
                 match self.queue.as_ref() {
                     Some(q) if deadline < q.t_start_ns => last,
                     Some(q) => match q.slot_at(deadline) {
-                        Some((_, c)) => c,
-                        // The old queue has run out: the executor's watchdog holds the car (brakes).
-                        None => Control::default(),
+                        Some((_, c)) if c.is_finite() => c,
+                        // The old queue has run out, or its slot is not finite (the executor never sends
+                        // one): the executor's watchdog holds the car (brakes).
+                        _ => Control::default(),
                     },
                     None => Control::default(),
                 }
@@ -226,6 +227,21 @@ mod tests {
         c.on_actuation(&act(1_010_000_000, 9.0));
         c.committed(1_060_000_000, 1_061_000_000, 20, &mut out);
         assert_eq!(out, vec![Control::default()]);
+    }
+
+    #[test]
+    fn a_queue_with_non_finite_controls_commits_the_watchdog_not_its_nans() {
+        // A second publisher's queue of NaN controls (scripts/chaos, rogue-queue nan): the executor never sends
+        // them; a committed NaN would make every rollout of the next plans non-finite (no plan for as long as
+        // that queue is in force: 6 s measured before this rule).
+        let mut c = Commitment::new(TAU, 200_000_000);
+        c.on_actuation(&act(1_000_000_000, 2.0));
+        c.on_queue(&queue(1_000_000_000, &[f64::NAN, f64::NAN, f64::NAN, f64::NAN]));
+        let mut out = Vec::new();
+        c.committed(1_001_000_000, 1_160_000_000, 20, &mut out);
+        assert_eq!(out.len(), 4);
+        assert!(out.iter().all(|c| c.is_finite()), "{out:?}");
+        assert_eq!(out[1..], [Control::default(); 3]);
     }
 
     #[test]
