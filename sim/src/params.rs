@@ -80,6 +80,8 @@ pub struct SimParams {
     pub sensor_latency_s: f64,
     pub truth_hz: f64,
     pub command_timeout_s: f64,
+    /// The firmware's brake current after a command timeout (0: the motor is released, the car coasts).
+    pub timeout_brake_current_a: f64,
     pub seed: u64,
     pub initial_x: f64,
     pub initial_y: f64,
@@ -138,8 +140,9 @@ impl SimParams {
                 return Err(ParamError { key, value, expected: "expected a finite number > 0" });
             }
         }
-        let non_negative: [(&'static str, f64); 13] = [
+        let non_negative: [(&'static str, f64); 14] = [
             ("sim.sensor_latency_s", self.sensor_latency_s),
+            ("sim.timeout_brake_current_a", self.timeout_brake_current_a),
             ("sim.vehicle.cg_height_m", v.cg_height_m),
             ("sim.vehicle.drag_const_mps2", v.drag_const_mps2),
             ("sim.vehicle.drag_linear_per_s", v.drag_linear_per_s),

@@ -1,7 +1,8 @@
 //! The VESC firmware's side of the UART protocol: decodes commands from the byte stream, drives the plant,
 //! answers `FW_VERSION` and `GET_VALUES`, and implements the firmware's command timeout (no motor command or
-//! `ALIVE` for `command_timeout_s` → the motor is released and the car coasts). Servo commands do not reset
-//! the timeout, as on the real firmware.
+//! `ALIVE` for `command_timeout_s` → the motor is released and the car coasts, or, with a timeout brake
+//! current set (the firmware's "Timeout Brake Current"), it brakes with that current). Servo commands do not
+//! reset the timeout, as on the real firmware.
 
 use fkd_common::vesc::{FrameDecoder, FwVersion, Packet, MAX_FRAME};
 
@@ -20,6 +21,8 @@ pub struct EmuStats {
 pub struct VescEmulator {
     decoder: FrameDecoder,
     timeout_ns: u64,
+    /// Brake current after a timeout [A]; 0: release the motor.
+    timeout_brake_a: f64,
     /// Time of the last motor command or ALIVE; `None` while the motor is released by timeout.
     last_motor_cmd_ns: Option<u64>,
     fw: FwVersion,
@@ -31,10 +34,17 @@ impl VescEmulator {
         Self {
             decoder: FrameDecoder::new(),
             timeout_ns: fkd_common::clock::s_to_ns(command_timeout_s),
+            timeout_brake_a: 0.0,
             last_motor_cmd_ns: None,
             fw: FwVersion::new(6, 2, "FKD_SIM", *b"fkd-sim-0001"),
             stats: EmuStats::default(),
         }
+    }
+
+    /// After a command timeout, brake with `current_a` amperes instead of releasing the motor (0: release).
+    pub fn with_timeout_brake(mut self, current_a: f64) -> Self {
+        self.timeout_brake_a = if current_a.is_finite() { current_a.max(0.0) } else { 0.0 };
+        self
     }
 
     pub fn stats(&self) -> EmuStats {
@@ -100,7 +110,11 @@ impl VescEmulator {
     pub fn tick(&mut self, now_ns: u64, car: &mut Car) {
         if let Some(t) = self.last_motor_cmd_ns {
             if now_ns.saturating_sub(t) > self.timeout_ns {
-                car.release_motor();
+                if self.timeout_brake_a > 0.0 {
+                    car.set_brake(self.timeout_brake_a);
+                } else {
+                    car.release_motor();
+                }
                 self.last_motor_cmd_ns = None;
                 self.stats.timeouts += 1;
             }
@@ -162,5 +176,18 @@ mod tests {
         assert!(matches!(car.esc_mode(), EscMode::Driving { .. }));
         emu.tick(3_900_000_000, &mut car);
         assert_eq!(car.esc_mode(), EscMode::Released);
+    }
+
+    #[test]
+    fn with_a_timeout_brake_current_the_timeout_brakes() {
+        let mut car = Car::new(&SimParams::default_car());
+        let mut emu = VescEmulator::new(0.25).with_timeout_brake(20.0);
+        let mut sink = |_: &[u8]| {};
+        emu.on_bytes(&frame(Packet::SetRpm(10000)), 0, &mut car, &mut sink);
+        emu.tick(240_000_000, &mut car);
+        assert!(matches!(car.esc_mode(), EscMode::Driving { .. }));
+        emu.tick(250_000_001, &mut car);
+        assert_eq!(car.esc_mode(), EscMode::Braking { current_a: 20.0 });
+        assert_eq!(emu.stats().timeouts, 1);
     }
 }

@@ -26,7 +26,7 @@ impl SimWorld {
         let step_ns = s_to_ns(1.0 / p.physics_hz).max(1);
         Self {
             car: Car::new(p),
-            emu: VescEmulator::new(p.command_timeout_s),
+            emu: VescEmulator::new(p.command_timeout_s).with_timeout_brake(p.timeout_brake_current_a),
             sensor: SensorEmulator::new(p.sensor_hz, p.sensor_latency_s, p.noise, p.seed),
             step_ns,
             truth_every: ((p.physics_hz / p.truth_hz).round() as u64).max(1),
