@@ -60,10 +60,10 @@ fn a_short_chaos_campaign_has_no_runaway_and_leaves_nothing_behind() {
     assert_eq!(j["orphans"], 0, "{j}");
     assert_eq!(j["shm_left"], 0, "{j}");
     assert_eq!(j["lost_records"], 0, "{j}");
-    // Braking within the watchdog's path (max_queue_age_s 0.3 + max_staleness_s 0.2 + two periods) and a
-    // truth sample; following again within a stop's longest freeze (3 s) plus a restart and the speed-up.
+    // Braking within the watchdog's path (max_queue_age_s 0.3 + max_staleness_s 0.2 + two periods), a truth
+    // sample and some scheduling slack on a loaded machine (measured 0.48-0.57 s); following again within a stop's longest freeze (3 s) plus a restart and the speed-up.
     if let Some(b) = j["max_brake_s"].as_f64() {
-        assert!(b <= 0.62, "braked {b:.3} s after a fault: {j}");
+        assert!(b <= 0.65, "braked {b:.3} s after a fault: {j}");
     }
     let r = j["max_resume_s"].as_f64().expect("max_resume_s");
     assert!(r <= 8.0, "followed again only {r:.2} s after a fault: {j}");

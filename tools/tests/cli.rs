@@ -3,13 +3,14 @@
 
 use std::process::Command;
 
-const TOOLS: [&str; 6] = [
+const TOOLS: [&str; 7] = [
     env!("CARGO_BIN_EXE_fkd-teleop"),
     env!("CARGO_BIN_EXE_fkd-record"),
     env!("CARGO_BIN_EXE_fkd-monitor"),
     env!("CARGO_BIN_EXE_fkd-collect-fast"),
     env!("CARGO_BIN_EXE_fkd-lockstep"),
     env!("CARGO_BIN_EXE_fkd-calibrate"),
+    env!("CARGO_BIN_EXE_fkd-rogue"),
 ];
 
 #[test]
@@ -70,6 +71,16 @@ fn bad_inputs_are_named() {
     let out = Command::new(env!("CARGO_BIN_EXE_fkd-record")).args(["export", "/nonexistent.fkdlog"]).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("--out") && err.contains("--mcap"), "{err}");
+    // fkd-rogue: a mode that does not fit the topic, a bad duration (before it touches any service).
+    for (args, named) in [
+        (&["--topic", "sensor", "--mode", "nan"][..], "--topic sensor"),
+        (&["--topic", "queue", "--mode", "jump"][..], "--mode jump"),
+        (&["--topic", "queue", "--mode", "wild", "--duration=-1"][..], "--duration -1"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_fkd-rogue")).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(named), "fkd-rogue {args:?}: {err}");
+    }
     // A bad calibration parameter is named.
     let out = Command::new(env!("CARGO_BIN_EXE_fkd-calibrate"))
         .args(["/nonexistent.fkdlog", "--wheelbase", "0.3", "--settle", "-1"])
