@@ -84,15 +84,23 @@ type Res<T> = Result<T, Box<dyn std::error::Error>>;
 struct Recent<T: TopicType> {
     sub: Sub<T>,
     seen: VecDeque<(u64, T)>,
+    /// A message's publish time.
+    t_pub: fn(&T) -> u64,
 }
 
+/// A message published further than this from now is not a real one: it is one of ours (stale: 2 s old,
+/// future: 5 s ahead), which the subscriber receives too. Copying it would shift the times again.
+const OWN_MARGIN_NS: u64 = NS_PER_S / 2;
+
 impl<T: TopicType> Recent<T> {
-    fn new(node: &ipc::Node, prefix: &str, topic: &ipc::Topic) -> Res<Self> {
-        Ok(Self { sub: Sub::observer(node, prefix, topic)?, seen: VecDeque::new() })
+    fn new(node: &ipc::Node, prefix: &str, topic: &ipc::Topic, t_pub: fn(&T) -> u64) -> Res<Self> {
+        Ok(Self { sub: Sub::observer(node, prefix, topic)?, seen: VecDeque::new(), t_pub })
     }
     fn take(&mut self, now: u64) -> Res<()> {
         while let Some(m) = self.sub.recv()? {
-            self.seen.push_back((now, m));
+            if (self.t_pub)(&m).abs_diff(now) <= OWN_MARGIN_NS {
+                self.seen.push_back((now, m));
+            }
         }
         while self.seen.front().is_some_and(|(t, _)| now.saturating_sub(*t) > NS_PER_S) {
             self.seen.pop_front();
@@ -153,7 +161,7 @@ fn run(args: Args) -> Res<()> {
     let sent = match args.topic {
         Topic::Sensor => jump(&node, &prefix, &clock, &mut rng, args.jump_m)?,
         Topic::Queue => {
-            let mut recent = Recent::<ControlQueue>::new(&node, &prefix, &ipc::QUEUE)?;
+            let mut recent = Recent::<ControlQueue>::new(&node, &prefix, &ipc::QUEUE, |q| q.t_pub_ns)?;
             let publ: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE)?;
             let service = publ.service().to_string();
             flood(&args, &clock, &mut recent, |recent, i, now, rng| {
@@ -182,7 +190,7 @@ fn run(args: Args) -> Res<()> {
             })?
         }
         Topic::Plan => {
-            let mut recent = Recent::<ControlPlan>::new(&node, &prefix, &ipc::PLAN)?;
+            let mut recent = Recent::<ControlPlan>::new(&node, &prefix, &ipc::PLAN, |p| p.t_pub_ns)?;
             let publ: Pub<ControlPlan> = Pub::new(&node, &prefix, &ipc::PLAN)?;
             let service = publ.service().to_string();
             flood(&args, &clock, &mut recent, |recent, i, now, rng| {
