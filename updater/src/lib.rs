@@ -83,6 +83,12 @@ impl Default for UpdaterConfig {
     }
 }
 
+/// A plan whose origin lies further than this ahead of the updater's clock is dropped, and it does not move
+/// the out-of-order mark: an origin is a measurement time, so on one clock it is never in the future. A single
+/// plan stamped 5 s ahead (scripts/chaos, `rogue-plan` `future`) otherwise made every real plan "out of
+/// order" for 5 s: the car stood for 6.4 s. As `[estimator].max_future_s` for samples.
+pub const MAX_FUTURE_NS: u64 = 500_000_000;
+
 /// Why a plan was not forwarded.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum Dropped {
@@ -90,6 +96,10 @@ pub enum Dropped {
     Malformed { seq: u64, len: u32, dt_ns: u64 },
     #[error("plan {seq} holds a non-finite control at step {step}")]
     NonFinite { seq: u64, step: usize },
+    #[error(
+        "plan {seq} starts {ahead_ms:.0} ms in the future (at most 500 ms allowed): clocks apart, or a bad producer"
+    )]
+    Future { seq: u64, ahead_ms: f64 },
     #[error("plan {seq} starts at {t_origin_ns} ns, before the last forwarded plan's origin")]
     OutOfOrder { seq: u64, t_origin_ns: u64 },
     #[error("plan {seq} is {age_ms:.1} ms old: {remaining} controls left, at least {min} needed")]
@@ -149,6 +159,9 @@ impl UpdaterCore {
         }
         if let Some(step) = plan.controls[..len].iter().position(|c| !c.is_finite()) {
             return Err(Dropped::NonFinite { seq: plan.seq, step });
+        }
+        if plan.t_origin_ns > now_ns.saturating_add(MAX_FUTURE_NS) {
+            return Err(Dropped::Future { seq: plan.seq, ahead_ms: (plan.t_origin_ns - now_ns) as f64 * 1e-6 });
         }
         if self.last_origin_ns.is_some_and(|t| plan.t_origin_ns < t) {
             return Err(Dropped::OutOfOrder { seq: plan.seq, t_origin_ns: plan.t_origin_ns });
@@ -249,6 +262,17 @@ mod tests {
         assert!(matches!(u.on_plan(&p, 2_000_000_000), Err(Dropped::Malformed { .. })));
         assert_eq!(u.stats().forwarded, 1);
         assert_eq!(u.stats().dropped, 5);
+    }
+
+    #[test]
+    fn a_plan_from_the_future_is_dropped_and_does_not_block_the_real_ones() {
+        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.0, min_remaining: 1 });
+        let now = 10_000_000_000;
+        assert!(matches!(u.on_plan(&plan(1, now + 5_000_000_000, 20), now), Err(Dropped::Future { seq: 1, .. })));
+        // The real plan after it is not "out of order".
+        assert!(u.on_plan(&plan(2, now - 20_000_000, 20), now).is_ok());
+        // Up to MAX_FUTURE_NS ahead is still taken (clocks a little apart).
+        assert!(u.on_plan(&plan(3, now + MAX_FUTURE_NS, 20), now).is_ok());
     }
 
     #[test]
