@@ -118,8 +118,16 @@ fn make_target(name: &str) -> Result<Box<dyn Target>, String> {
     })
 }
 
-/// Runs `targets` for `seconds` in all (an equal share each), seeded with `seed`.
-pub fn run(targets: &[String], seconds: f64, seed: u64, mut progress: impl FnMut(&Counts)) -> Vec<Counts> {
+/// Runs `targets` for `seconds` in all (an equal share each), and each for at least `min_inputs` inputs
+/// whatever the time (so a short run tries the same first inputs on a slow or busy machine), seeded with
+/// `seed`.
+pub fn run(
+    targets: &[String],
+    seconds: f64,
+    min_inputs: u64,
+    seed: u64,
+    mut progress: impl FnMut(&Counts),
+) -> Vec<Counts> {
     quiet_panics();
     let share = Duration::from_secs_f64((seconds / targets.len().max(1) as f64).max(0.0));
     // The watchdog: an input that runs past the stall limit is a hang; say which and stop.
@@ -153,7 +161,7 @@ pub fn run(targets: &[String], seconds: f64, seed: u64, mut progress: impl FnMut
         };
         let mut rng = target_rng(seed, name);
         let start = Instant::now();
-        while start.elapsed() < share {
+        while start.elapsed() < share || counts.tried < min_inputs {
             let i = counts.tried;
             target.generate(&mut rng);
             if let Ok(mut c) = current.lock() {
@@ -1035,11 +1043,12 @@ impl Target for OnnxTarget {
 mod tests {
     use super::*;
 
-    /// Every target runs a short while without a crash (the long run is `fkd-fuzz`).
+    /// Every target runs a short while without a crash (the long run is `fkd-fuzz`): 0.3 s each, and at
+    /// least its first 200 inputs (under qemu-user the config target managed only 5 in 0.3 s, all rejected).
     #[test]
     fn every_target_runs_briefly_without_a_crash() {
         let targets: Vec<String> = TARGETS.iter().filter(|t| **t != "onnx").map(|t| t.to_string()).collect();
-        let counts = run(&targets, 0.3 * targets.len() as f64, 7, |_| {});
+        let counts = run(&targets, 0.3 * targets.len() as f64, 200, 7, |_| {});
         for c in &counts {
             assert!(c.tried > 0 && c.crashes == 0, "{c:?}");
             assert!(c.ok > 0 || c.target == "record", "{c:?}: no input was accepted");

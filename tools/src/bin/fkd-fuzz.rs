@@ -42,7 +42,7 @@ fn main() {
         "{:<13} {:>10} {:>10} {:>10} {:>8} {:>12} {:>7}",
         "target", "tried", "ok", "errors", "crashes", "slowest_ms", "s"
     );
-    let counts = fuzz::run(&targets, args.seconds, args.seed, |c| match &c.skipped {
+    let counts = fuzz::run(&targets, args.seconds, 0, args.seed, |c| match &c.skipped {
         Some(why) => println!("{:<13} skipped: {why}", c.target),
         None => println!(
             "{:<13} {:>10} {:>10} {:>10} {:>8} {:>12.3} {:>7.1}",
