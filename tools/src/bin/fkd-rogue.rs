@@ -74,6 +74,15 @@ struct Args {
     sys: SystemArgs,
 }
 
+/// How far a stale (2 s into the past) or future-dated (5 s ahead) copy is moved from now [ns].
+fn time_shift_ns(mode: Mode) -> i64 {
+    if mode == Mode::Stale {
+        -2 * NS_PER_S as i64
+    } else {
+        5 * NS_PER_S as i64
+    }
+}
+
 fn main() {
     exit_on_error("fkd-rogue", run(Args::parse()));
 }
@@ -176,7 +185,7 @@ fn run(args: Args) -> Res<()> {
                         ..Default::default()
                     },
                     Mode::Stale | Mode::Future => {
-                        let by = if args.mode == Mode::Stale { -2 * NS_PER_S as i64 } else { 5 * NS_PER_S as i64 };
+                        let by = time_shift_ns(args.mode);
                         let mut q = recent.newest(&service)?;
                         let age = now.saturating_sub(q.t_pub_ns) as i64;
                         q.t_pub_ns = shift(q.t_pub_ns, by + age);
@@ -206,7 +215,7 @@ fn run(args: Args) -> Res<()> {
                         ..Default::default()
                     },
                     Mode::Stale | Mode::Future => {
-                        let by = if args.mode == Mode::Stale { -2 * NS_PER_S as i64 } else { 5 * NS_PER_S as i64 };
+                        let by = time_shift_ns(args.mode);
                         let mut p = recent.newest(&service)?;
                         let age = now.saturating_sub(p.t_pub_ns) as i64;
                         p.t_pub_ns = shift(p.t_pub_ns, by + age);
