@@ -45,8 +45,10 @@ fn mcap_export_reads_back_in_python_with_every_stream_and_message() {
     std::fs::create_dir_all(&dir).unwrap();
     let drive = dir.join("drive.fkdlog");
     let cfg = repo().join("config/default.toml");
+    // A minute in the suite; `FKD_MCAP_TEST_MINUTES=10` runs the same check on a 10-minute recording.
+    let minutes = std::env::var("FKD_MCAP_TEST_MINUTES").unwrap_or_else(|_| "1".into());
     run(Command::new(env!("CARGO_BIN_EXE_fkd-collect-fast"))
-        .args(["--minutes", "1", "--seed", "3", "--config"])
+        .args(["--minutes", minutes.as_str(), "--seed", "3", "--config"])
         .arg(&cfg)
         .arg("--out")
         .arg(&drive));
