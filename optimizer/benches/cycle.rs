@@ -28,8 +28,10 @@ use fkd_common::geometry::Path;
 use fkd_common::{Control, State};
 use fkd_learn::model::ForwardModel;
 use fkd_learn::onnx_model::OnnxFkd;
-use fkd_optimizer::replay::{bicycle, connect_times, follow_times, record, record_u_turn, Replay, SPEED};
-use fkd_optimizer::{OptimizerConfig, HISTORY};
+use fkd_optimizer::replay::{
+    bicycle, connect_times, follow_times, record, record_u_turn, rollout41_times, Replay, SPEED,
+};
+use fkd_optimizer::{OptimizerConfig, SolverMethod, HISTORY};
 
 struct Counting;
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
@@ -81,7 +83,7 @@ fn connect_report(
     );
 }
 
-fn timing_report(label: &str, r: &mut Replay, cycles: usize) {
+fn timing_report(label: &str, r: &mut Replay, cycles: usize) -> f64 {
     follow_times(r, 20, 0); // warm up
                             // (the sample vector's one allocation is negligible over `cycles`)
     let a0 = ALLOCS.load(Ordering::Relaxed);
@@ -96,6 +98,15 @@ fn timing_report(label: &str, r: &mut Replay, cycles: usize) {
         t.mean_iterations,
         allocs as f64 / cycles as f64
     );
+    t.p(0.5)
+}
+
+/// The solver before the engine's own Gauss-Newton (the baseline): argmin, every solve to `max_iterations`.
+fn with_argmin(cfg: &OptimizerConfig) -> OptimizerConfig {
+    let mut a = cfg.clone();
+    a.solver.method = SolverMethod::Argmin;
+    a.solver.warm_max_iterations = 0;
+    a
 }
 
 fn main() {
@@ -110,18 +121,31 @@ fn main() {
 
     let cycles = 2 * hists.len();
     println!("path following cycle, figure 8 at {SPEED} m/s, horizon 1 s (n = 20), {} recorded states", hists.len());
+    let argmin = with_argmin(&cfg);
     timing_report("bicycle", &mut Replay::new(Box::new(bicycle(&cfg)), &path, &cfg, &hists), cycles);
+    timing_report("bicycle, argmin", &mut Replay::new(Box::new(bicycle(&cfg)), &path, &argmin, &hists), cycles);
     if fkd_path.is_some() {
         let m = load();
         println!("FKD model {} (ONNX Runtime {})", m.path().display(), m.library().display());
-        timing_report("FKD (ort, 1 thread)", &mut Replay::new(Box::new(m), &path, &cfg, &hists), cycles);
+        let r41 = rollout41_times(&mut load(), &hists[hists.len() / 2], 200).p(0.5);
+        let gn = timing_report("FKD (ort, 1 thread)", &mut Replay::new(Box::new(m), &path, &cfg, &hists), cycles);
+        let am = timing_report("FKD, argmin", &mut Replay::new(Box::new(load()), &path, &argmin, &hists), cycles);
+        println!(
+            "FKD one batch-41 rollout of 1 s: p50 {r41:.3} ms; cycle p50 = {:.1} rollouts (argmin {:.1}); argmin / own \
+             {:.2}x",
+            gn / r41,
+            am / r41,
+            am / gn
+        );
     }
 
     let u = record_u_turn(&cfg);
     println!("connector, U-turn to (-5, 0, 3 pi / 2) at rest, replanning every 0.2 s, {} plans per run", u.len());
     connect_report("bicycle", Box::new(bicycle(&cfg)), &cfg, &u, 10);
+    connect_report("bicycle, argmin", Box::new(bicycle(&cfg)), &argmin, &u, 10);
     if fkd_path.is_some() {
         connect_report("FKD (ort, 1 thread)", Box::new(load()), &cfg, &u, 10);
+        connect_report("FKD, argmin", Box::new(load()), &argmin, &u, 10);
     }
 
     let mut c = Criterion::default().configure_from_args();

@@ -21,17 +21,45 @@ impl LimitsConfig {
     }
 }
 
-/// `[optimizer.solver]`: argmin's Gauss-Newton with a backtracking line search.
+/// `[optimizer.solver] method`: which Gauss-Newton runs (both over the same batched Jacobian).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SolverMethod {
+    /// The engine's own Gauss-Newton over preallocated buffers: an iteration is two model calls, the
+    /// Jacobian's batch and one batch of `line_search_batch` step lengths (`fkd_optimizer::nls`).
+    GaussNewton,
+    /// argmin's `GaussNewtonLS` with its backtracking line search: one model call per trial step length,
+    /// and allocations per iteration (the baseline the engine's own is measured against).
+    Argmin,
+}
+
+/// `[optimizer.solver]`: Gauss-Newton with a backtracking (Armijo) line search.
 #[derive(Debug, Clone, Copy, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SolverConfig {
+    pub method: SolverMethod,
+    pub line_search_batch: u32,
     pub max_iterations: u64,
+    /// Real-time iteration: a solve warm-started from the last plan stops after this many Gauss-Newton
+    /// iterations (0: `max_iterations`, as a cold start).
+    pub warm_max_iterations: u64,
     pub tolerance: f64,
     pub fd_step: f64,
     pub armijo_c: f64,
     pub backtrack_rho: f64,
     pub max_evaluations: u32,
     pub param_clip: f64,
+}
+
+impl SolverConfig {
+    /// The settings of a solve warm-started from the last plan (`warm_max_iterations`).
+    pub fn warm(&self) -> Self {
+        let mut s = *self;
+        if s.warm_max_iterations > 0 {
+            s.max_iterations = s.warm_max_iterations;
+        }
+        s
+    }
 }
 
 /// `[optimizer.follow] objective`: what the path follower minimizes.
@@ -213,6 +241,12 @@ impl OptimizerConfig {
         )?;
         check("optimizer.solver.max_evaluations", s.max_evaluations as f64, s.max_evaluations >= 2, "expected >= 2")?;
         check("optimizer.solver.param_clip", s.param_clip, s.param_clip > 0.0, POS)?;
+        check(
+            "optimizer.solver.line_search_batch",
+            s.line_search_batch as f64,
+            (1..=crate::nls::MAX_TRIALS as u32).contains(&s.line_search_batch),
+            "expected 1..=16",
+        )?;
 
         check(
             "optimizer.follow.horizon_s",

@@ -317,11 +317,17 @@ impl Planner for Connector {
         for idx in 0..self.cand_n.len() {
             let (n, is_warm) = self.cand_n[idx];
             let hz = Horizon::with_max_knots(n, self.cfg.max_knots);
-            match warm {
-                Some(k) if is_warm => self.warm_seed(k, hz),
-                _ => self.arc_seed(&xi, hz),
-            }
-            let solved = match self.engine.solve(&obj, self.map, hz, &self.start[..hz.params()], &self.solver) {
+            let solver = match warm {
+                Some(k) if is_warm => {
+                    self.warm_seed(k, hz);
+                    self.solver.warm()
+                }
+                _ => {
+                    self.arc_seed(&xi, hz);
+                    self.solver
+                }
+            };
+            let solved = match self.engine.solve(&obj, self.map, hz, &self.start[..hz.params()], &solver) {
                 Ok(s) => s,
                 Err(e) => {
                     last_err = Some(e);

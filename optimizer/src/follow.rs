@@ -169,6 +169,18 @@ impl Objective for FollowObjective<'_> {
     }
 }
 
+/// Fills the parameter pairs after the first `kept` with the last kept pair (the steps a plan with fewer free
+/// steps did not optimize, for the next warm start).
+fn pad_params(params: &mut [f64], kept: usize) {
+    if kept == 0 {
+        return;
+    }
+    let (p, q) = (params[2 * kept - 2], params[2 * kept - 1]);
+    for pq in params[2 * kept..].chunks_exact_mut(2) {
+        (pq[0], pq[1]) = (p, q);
+    }
+}
+
 /// The paper's path follower over any [`ForwardModel`].
 pub struct PathFollower {
     engine: Engine,
@@ -184,8 +196,9 @@ pub struct PathFollower {
     params: Vec<f64>,
     /// Start time of the previous plan's first free (optimized) step: the warm start's reference.
     prev_t_ns: Option<u64>,
-    /// Steps of the last plan that were committed (not optimized).
+    /// Steps of the last plan that were committed (not optimized), and its free (optimized) steps.
     committed_steps: usize,
+    free_steps: usize,
     located: Option<Located>,
     last: Option<Solved>,
     name: String,
@@ -239,6 +252,7 @@ impl PathFollower {
             params: vec![0.0; 2 * n],
             prev_t_ns: None,
             committed_steps: 0,
+            free_steps: n,
             located: None,
             last: None,
             name,
@@ -254,14 +268,21 @@ impl PathFollower {
         &self.path
     }
 
-    /// Steps in the horizon.
+    /// Steps in the horizon, counted from the origin state (committed steps included; see [`Self::free_steps`]).
     pub fn horizon_steps(&self) -> usize {
         self.n
     }
 
+    /// The free (optimized) steps of a plan after `committed` committed ones: the horizon's remainder, at
+    /// least half the horizon. So a plan's rollout stays `n` steps long (a whole number of the FKD's 10-step
+    /// calls for a 1 s horizon) unless more than half of it is committed.
+    pub fn free_steps(&self, committed: usize) -> usize {
+        self.n.saturating_sub(committed).max(self.n.div_ceil(2))
+    }
+
     /// The reference of the last plan (one point per step, committed steps first).
     pub fn reference(&self) -> &[RefPoint] {
-        &self.reference[..self.committed_steps + self.n]
+        &self.reference[..self.committed_steps + self.free_steps]
     }
 
     /// Steps of the last plan that were committed (fixed to [`Planner::commit`]'s controls).
@@ -305,13 +326,14 @@ impl PathFollower {
     }
 
     fn cold_start(&mut self) {
-        let k = self.committed_steps;
-        for (i, r) in self.reference[k..k + self.n].iter().enumerate() {
+        let (k, free) = (self.committed_steps, self.free_steps);
+        for (i, r) in self.reference[k..k + free].iter().enumerate() {
             let v = r.v.max(self.cfg.v_min_mps + 0.1 * (self.map.v_max - self.cfg.v_min_mps));
             let (p, q) = self.map.params(Control { v, omega: v * r.kappa }, self.solver.param_clip);
             self.params[2 * i] = p;
             self.params[2 * i + 1] = q;
         }
+        pad_params(&mut self.params, free);
     }
 }
 
@@ -330,13 +352,14 @@ impl Planner for PathFollower {
         let xi = history[HISTORY - 1];
         let loc = self.localizer.locate(&self.path, xi.x, xi.y, xi.theta);
         self.located = Some(loc);
-        let free = self.n;
-        let k = self.engine.committed().len().min(MAX_STEPS - free);
-        self.committed_steps = k;
+        let k = self.engine.committed().len().min(MAX_STEPS - self.n.div_ceil(2));
+        let free = self.free_steps(k);
+        (self.committed_steps, self.free_steps) = (k, free);
         let total = k + free;
         build_reference(&self.path, loc.progress, xi.theta, self.speed_mps, self.tau_s, &mut self.reference[..total]);
         let t_free_ns = t_origin_ns + (k as f64 * self.tau_s * 1e9).round() as u64;
-        if !self.warm_start(t_free_ns) {
+        let warm = self.warm_start(t_free_ns);
+        if !warm {
             self.cold_start();
         }
         self.engine.set_history(history);
@@ -352,7 +375,8 @@ impl Planner for PathFollower {
             kappa_before: before.omega / before.vx.abs().max(KAPPA_MIN_SPEED),
             cfg: &self.cfg,
         };
-        let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params, &self.solver);
+        let solver = if warm { self.solver.warm() } else { self.solver };
+        let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params[..2 * free], &solver);
         self.engine.set_committed(&[]);
         let solved = match r {
             Ok(s) => s,
@@ -366,7 +390,8 @@ impl Planner for PathFollower {
             self.prev_t_ns = None;
             return Err(PlanError::NonFinitePlan("the best plan has a non-finite control or state".into()));
         }
-        self.params.copy_from_slice(&e.best_params[..2 * free]);
+        self.params[..2 * free].copy_from_slice(&e.best_params[..2 * free]);
+        pad_params(&mut self.params, free);
         self.prev_t_ns = Some(t_free_ns);
         self.last = Some(solved);
         out.controls.extend_from_slice(&e.best_controls[..n]);
@@ -598,10 +623,12 @@ mod tests {
         let committed = [Control { v: 2.0, omega: 1.5 }; 3];
         f.commit(None, &committed);
         f.plan(&hist, 1_000_000_000, &mut plan).unwrap();
+        // The horizon counts from the origin state: 3 committed steps and n − 3 free ones.
         let n = f.horizon_steps();
-        assert_eq!((plan.controls.len(), plan.predicted.len(), f.committed_steps()), (n + 3, n + 3, 3));
+        assert_eq!((plan.controls.len(), plan.predicted.len(), f.committed_steps()), (n, n, 3));
+        assert_eq!(f.free_steps(3), n - 3);
         assert_eq!(&plan.controls[..3], &committed);
-        assert_eq!(f.reference().len(), n + 3);
+        assert_eq!(f.reference().len(), n);
         let cfg = OptimizerConfig::defaults();
         let mut m = KinematicBicycle::new(0.05, cfg.limits.wheelbase_m, cfg.limits.max_steer_rad);
         let mut expect = [State::default(); 3];

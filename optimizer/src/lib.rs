@@ -29,7 +29,7 @@ pub mod reference;
 pub mod replay;
 pub mod runner;
 
-pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig};
+pub use config::{ConnectConfig, FollowConfig, LimitsConfig, OptimizerConfig, SolverConfig, SolverMethod};
 pub use connect::{Connector, Goal};
 pub use fkd_learn::model::{ForwardModel, ModelError, HISTORY};
 pub use follow::PathFollower;

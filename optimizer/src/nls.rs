@@ -37,11 +37,14 @@ use argmin::solver::linesearch::BacktrackingLineSearch;
 use fkd_common::{Control, State, MAX_STEPS};
 use nalgebra::{DMatrix, DVector};
 
-use crate::config::SolverConfig;
+use crate::config::{SolverConfig, SolverMethod};
 use crate::{ForwardModel, ModelError, PlanError, PlanStatus, HISTORY};
 
 /// Residual value given to every row of a candidate whose rollout is not finite (the line search backs off).
 const PENALTY: f64 = 1e3;
+
+/// The most step lengths one batched line-search call tries (`[optimizer.solver] line_search_batch`).
+pub const MAX_TRIALS: usize = 16;
 
 /// The map from unconstrained parameters to controls within the limits (see the module doc).
 #[derive(Debug, Clone, Copy)]
@@ -167,7 +170,16 @@ pub struct Engine {
     controls: Vec<Control>,
     states: Vec<State>,
     res: Vec<f64>,
-    scratch: Vec<f64>,
+    /// Knot parameters of every candidate of a batched rollout (Jacobian columns, line-search trials).
+    cand: Vec<f64>,
+    /// Gauss-Newton buffers: the point, the Jacobian (rows × params, column-major), JᵀJ, Jᵀr, the step.
+    x: Vec<f64>,
+    /// Knot parameters of the line search's trial points.
+    trials: Vec<f64>,
+    jac: Vec<f64>,
+    jtj: Vec<f64>,
+    grad: Vec<f64>,
+    step: Vec<f64>,
     pq: Vec<f64>,
     last_params: Vec<f64>,
     last_res: Vec<f64>,
@@ -195,7 +207,13 @@ impl Engine {
             controls: vec![Control::default(); cand * MAX_STEPS],
             states: vec![State::default(); cand * MAX_STEPS],
             res: vec![0.0; cand * rows],
-            scratch: vec![0.0; 2 * MAX_STEPS],
+            cand: vec![0.0; cand * 2 * MAX_STEPS],
+            x: vec![0.0; 2 * MAX_STEPS],
+            trials: vec![0.0; MAX_TRIALS * 2 * MAX_STEPS],
+            jac: vec![0.0; rows * 2 * MAX_STEPS],
+            jtj: vec![0.0; 4 * MAX_STEPS * MAX_STEPS],
+            grad: vec![0.0; 2 * MAX_STEPS],
+            step: vec![0.0; 2 * MAX_STEPS],
             // Per-step parameters of every Jacobian candidate (expanded once, used for controls and residuals).
             pq: vec![0.0; cand * 2 * MAX_STEPS],
             last_params: vec![0.0; 2 * MAX_STEPS],
@@ -317,21 +335,46 @@ impl Engine {
         params: &[f64],
         h: f64,
     ) -> Result<(), ModelError> {
-        let (k, n, f) = (self.committed.len(), self.total(hz), hz.n);
-        let rows = obj.rows(n);
+        let rows = obj.rows(self.total(hz));
         let m = hz.params();
         let batch = m + 1;
+        let mut cand = std::mem::take(&mut self.cand);
         for b in 0..batch {
-            let pp = &mut self.scratch[..m];
+            let pp = &mut cand[b * m..(b + 1) * m];
             pp.copy_from_slice(params);
             if b > 0 {
                 pp[b - 1] += h;
             }
+        }
+        let r = self.rollout_candidates(obj, map, hz, &cand, batch);
+        self.cand = cand;
+        r?;
+        if let Some(bad) = self.res[..batch * rows].iter().position(|r| !r.is_finite()) {
+            let n = self.total(hz);
+            return Err(ModelError::NonFinite { candidate: bad / rows, step: (bad % rows) * n / rows.max(1) });
+        }
+        Ok(())
+    }
+
+    /// Rolls out the candidates whose knot parameters are the first `batch` rows of `cand` (`hz.params()`
+    /// each) in one model call; residuals of candidate `b` in `res[b * rows..(b + 1) * rows]`.
+    fn rollout_candidates<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        hz: Horizon,
+        cand: &[f64],
+        batch: usize,
+    ) -> Result<(), ModelError> {
+        let (k, n, f) = (self.committed.len(), self.total(hz), hz.n);
+        let rows = obj.rows(n);
+        let m = hz.params();
+        for b in 0..batch {
             let pq = &mut self.pq[b * 2 * f..(b + 1) * 2 * f];
-            hz.expand(pp, pq);
-            let cand = &mut self.controls[b * n..(b + 1) * n];
-            cand[..k].copy_from_slice(&self.committed);
-            map.controls(pq, &mut cand[k..]);
+            hz.expand(&cand[b * m..(b + 1) * m], pq);
+            let c = &mut self.controls[b * n..(b + 1) * n];
+            c[..k].copy_from_slice(&self.committed);
+            map.controls(pq, &mut c[k..]);
         }
         self.model.rollout(&self.history, &self.past, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
         for b in 0..batch {
@@ -342,10 +385,17 @@ impl Engine {
                 &mut self.res[b * rows..(b + 1) * rows],
             );
         }
-        if let Some(bad) = self.res[..batch * rows].iter().position(|r| !r.is_finite()) {
-            return Err(ModelError::NonFinite { candidate: bad / rows, step: (bad % rows) * n / rows.max(1) });
-        }
         Ok(())
+    }
+
+    /// Σ r² of candidate `b` of the last rollout, or infinity where a residual or a state is not finite.
+    fn candidate_cost(&self, rows: usize, n: usize, b: usize) -> f64 {
+        let r = &self.res[b * rows..(b + 1) * rows];
+        if r.iter().all(|x| x.is_finite()) && self.states[b * n..(b + 1) * n].iter().all(State::is_finite) {
+            r.iter().map(|x| x * x).sum()
+        } else {
+            f64::INFINITY
+        }
     }
 
     /// Residuals of candidate `b` of the last [`Engine::jacobian_rollout`].
@@ -389,32 +439,17 @@ impl Engine {
     ) -> Result<Solved, PlanError> {
         self.begin();
         self.committed.truncate(MAX_STEPS.saturating_sub(hz.n));
-        let argmin_err = |e: ArgminError| PlanError::Config(format!("solver setup: {e}"));
-        let ls = BacktrackingLineSearch::new(ArmijoCondition::new(cfg.armijo_c).map_err(argmin_err)?)
-            .rho(cfg.backtrack_rho)
-            .map_err(argmin_err)?;
-        let solver = GaussNewtonLS::new(ls).with_tolerance(cfg.tolerance).map_err(argmin_err)?;
-        let n = hz.n;
-        let op = Nls { eng: RefCell::new(self), obj, map, hz, h: cfg.fd_step, max_evals: cfg.max_evaluations };
-        let init = DVector::from_column_slice(p0);
-        type St = IterState<DVector<f64>, DVector<f64>, DMatrix<f64>, (), (), f64>;
-        let exec: Executor<_, _, St> = Executor::new(op, solver);
-        let run = exec.configure(|s| s.param(init).max_iters(cfg.max_iterations)).ctrlc(false).timer(false).run();
-        let status = match &run {
-            Ok(r) => match r.state.get_termination_reason() {
-                Some(TerminationReason::SolverConverged) => PlanStatus::Ok,
-                _ => PlanStatus::MaxIterations,
-            },
-            Err(_) => PlanStatus::MaxIterations,
+        let status = match cfg.method {
+            SolverMethod::GaussNewton => self.solve_gn(obj, &map, hz, p0, cfg),
+            SolverMethod::Argmin => self.solve_argmin(obj, map, hz, p0, cfg)?,
         };
-        drop(run);
         if let Some(e) = self.model_error.take() {
             return Err(PlanError::Model(e));
         }
         if !self.best_cost.is_finite() {
             return Err(PlanError::NonFinitePlan(format!(
                 "no finite rollout of {} from the start point (model {})",
-                n,
+                hz.n,
                 self.model.name()
             )));
         }
@@ -425,6 +460,250 @@ impl Engine {
             evaluations: self.evaluations + self.jacobians,
         })
     }
+
+    /// `method = "gauss-newton"`: Gauss-Newton over the engine's own buffers, two model calls an iteration.
+    fn solve_gn<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        hz: Horizon,
+        p0: &[f64],
+        cfg: &SolverConfig,
+    ) -> PlanStatus {
+        let m = hz.params();
+        let (mut x, mut trials) = (std::mem::take(&mut self.x), std::mem::take(&mut self.trials));
+        x[..m].copy_from_slice(p0);
+        let status = self.gn_iterations(obj, map, hz, &mut x[..m], &mut trials, cfg);
+        (self.x, self.trials) = (x, trials);
+        status
+    }
+
+    fn gn_iterations<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        hz: Horizon,
+        x: &mut [f64],
+        cand: &mut [f64],
+        cfg: &SolverConfig,
+    ) -> PlanStatus {
+        let n = self.total(hz);
+        let rows = obj.rows(n);
+        let m = hz.params();
+        let trials = cfg.line_search_batch as usize;
+        for _ in 0..cfg.max_iterations {
+            // 1. The Jacobian's 2m + 1 candidates in one call; candidate 0 is the point itself.
+            self.jacobians += 1;
+            if let Err(e) = self.jacobian_rollout(obj, map, hz, x, cfg.fd_step) {
+                if !matches!(e, ModelError::NonFinite { .. }) {
+                    self.model_error = Some(e);
+                }
+                return PlanStatus::MaxIterations;
+            }
+            let cost0: f64 = self.res[..rows].iter().map(|r| r * r).sum();
+            self.keep_if_best(x, 0, n, cost0);
+            // 2. The Gauss-Newton step: (JᵀJ) d = −Jᵀr.
+            let h = cfg.fd_step;
+            for j in 0..m {
+                let (col, base) = (&self.res[(j + 1) * rows..(j + 2) * rows], &self.res[..rows]);
+                for (o, (a, b)) in self.jac[j * rows..(j + 1) * rows].iter_mut().zip(col.iter().zip(base)) {
+                    *o = (a - b) / h;
+                }
+            }
+            for (j, g) in self.grad[..m].iter_mut().enumerate() {
+                *g = dot(&self.jac[j * rows..(j + 1) * rows], &self.res[..rows]);
+            }
+            if !self.gn_direction(rows, m) {
+                return PlanStatus::MaxIterations;
+            }
+            let slope: f64 = 2.0 * self.grad[..m].iter().zip(&self.step[..m]).map(|(g, d)| g * d).sum::<f64>();
+            // 3. The line search: `trials` step lengths 1, ρ, ρ², … in one call (a second call further down
+            // if none decreases enough); the lowest cost that passes Armijo is taken.
+            let mut taken = None;
+            for round in 0..2 {
+                if self.evaluations >= cfg.max_evaluations {
+                    return PlanStatus::MaxIterations;
+                }
+                let a0 = cfg.backtrack_rho.powi((round * trials) as i32);
+                for t in 0..trials {
+                    let a = a0 * cfg.backtrack_rho.powi(t as i32);
+                    for ((c, xi), d) in cand[t * m..(t + 1) * m].iter_mut().zip(x.iter()).zip(&self.step[..m]) {
+                        *c = xi + a * d;
+                    }
+                }
+                let costs = match self.trial_costs(obj, map, hz, cand, trials) {
+                    Ok(c) => c,
+                    Err(e) => {
+                        self.model_error = Some(e);
+                        return PlanStatus::MaxIterations;
+                    }
+                };
+                for t in 0..trials {
+                    let a = a0 * cfg.backtrack_rho.powi(t as i32);
+                    let armijo = costs[t] <= cost0 + cfg.armijo_c * a * slope;
+                    if armijo && taken.is_none_or(|(_, c)| costs[t] < c) {
+                        taken = Some((t, costs[t]));
+                    }
+                }
+                if let Some((t, cost)) = taken {
+                    x.copy_from_slice(&cand[t * m..(t + 1) * m]);
+                    if (cost0.sqrt() - cost.sqrt()).abs() < cfg.tolerance {
+                        return PlanStatus::Ok;
+                    }
+                    break;
+                }
+            }
+            if taken.is_none() {
+                // No step length decreases the cost: the point is as good as the model's differences tell.
+                return PlanStatus::Ok;
+            }
+        }
+        PlanStatus::MaxIterations
+    }
+
+    /// Solves `(JᵀJ) step = −Jᵀr` from `jac` and `grad` by Cholesky (a small multiple of the diagonal is
+    /// added where the product is not numerically positive definite). False where it still is not.
+    fn gn_direction(&mut self, rows: usize, m: usize) -> bool {
+        for damping in [0.0, 1e-9, 1e-6] {
+            // JᵀJ from the Jacobian's contiguous columns (no BLAS call: matrixmultiply allocates its packing
+            // buffers on every call).
+            let (jac, a) = (&self.jac[..rows * m], &mut self.jtj[..m * m]);
+            for i in 0..m {
+                for j in i..m {
+                    let d = dot(&jac[i * rows..(i + 1) * rows], &jac[j * rows..(j + 1) * rows]);
+                    a[i * m + j] = d;
+                    a[j * m + i] = d;
+                }
+            }
+            let scale = (0..m).map(|i| a[i * m + i]).fold(0.0, f64::max);
+            for i in 0..m {
+                a[i * m + i] += damping * scale;
+            }
+            for (s, g) in self.step[..m].iter_mut().zip(&self.grad[..m]) {
+                *s = -g;
+            }
+            if cholesky_solve(&mut self.jtj[..m * m], m, &mut self.step[..m]) {
+                return true;
+            }
+        }
+        false
+    }
+
+    /// Σ r² of the first `batch` candidates of `cand` (infinity where not finite), each kept if best; one
+    /// model call, or one call each where the batch has a non-finite rollout (the model then stops early).
+    fn trial_costs<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: &Mapping,
+        hz: Horizon,
+        cand: &[f64],
+        batch: usize,
+    ) -> Result<[f64; MAX_TRIALS], ModelError> {
+        let (n, m) = (self.total(hz), hz.params());
+        let rows = obj.rows(n);
+        let mut costs = [f64::INFINITY; MAX_TRIALS];
+        self.evaluations += 1;
+        match self.rollout_candidates(obj, map, hz, cand, batch) {
+            Ok(()) => {
+                for (b, c) in costs[..batch].iter_mut().enumerate() {
+                    *c = self.candidate_cost(rows, n, b);
+                    self.keep_if_best(&cand[b * m..(b + 1) * m], b, n, *c);
+                }
+            }
+            Err(ModelError::NonFinite { .. }) => {
+                for (b, c) in costs[..batch].iter_mut().enumerate() {
+                    let p = &cand[b * m..(b + 1) * m];
+                    match self.rollout_candidates(obj, map, hz, p, 1) {
+                        Ok(()) => *c = self.candidate_cost(rows, n, 0),
+                        Err(ModelError::NonFinite { .. }) => continue,
+                        Err(e) => return Err(e),
+                    }
+                    self.keep_if_best(p, 0, n, *c);
+                }
+            }
+            Err(e) => return Err(e),
+        }
+        Ok(costs)
+    }
+
+    /// `method = "argmin"`: argmin's `GaussNewtonLS` with its backtracking line search (single rollouts).
+    fn solve_argmin<O: Objective>(
+        &mut self,
+        obj: &O,
+        map: Mapping,
+        hz: Horizon,
+        p0: &[f64],
+        cfg: &SolverConfig,
+    ) -> Result<PlanStatus, PlanError> {
+        let argmin_err = |e: ArgminError| PlanError::Config(format!("solver setup: {e}"));
+        let ls = BacktrackingLineSearch::new(ArmijoCondition::new(cfg.armijo_c).map_err(argmin_err)?)
+            .rho(cfg.backtrack_rho)
+            .map_err(argmin_err)?;
+        let solver = GaussNewtonLS::new(ls).with_tolerance(cfg.tolerance).map_err(argmin_err)?;
+        let op = Nls { eng: RefCell::new(self), obj, map, hz, h: cfg.fd_step, max_evals: cfg.max_evaluations };
+        let init = DVector::from_column_slice(p0);
+        type St = IterState<DVector<f64>, DVector<f64>, DMatrix<f64>, (), (), f64>;
+        let exec: Executor<_, _, St> = Executor::new(op, solver);
+        let run = exec.configure(|s| s.param(init).max_iters(cfg.max_iterations)).ctrlc(false).timer(false).run();
+        Ok(match &run {
+            Ok(r) => match r.state.get_termination_reason() {
+                Some(TerminationReason::SolverConverged) => PlanStatus::Ok,
+                _ => PlanStatus::MaxIterations,
+            },
+            Err(_) => PlanStatus::MaxIterations,
+        })
+    }
+}
+
+/// `a · b` with four accumulators (so it vectorizes).
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    let mut acc = [0.0f64; 4];
+    let (ca, cb) = (a.chunks_exact(4), b.chunks_exact(4));
+    let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for k in 0..4 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc[0] + acc[1] + acc[2] + acc[3] + tail
+}
+
+/// Solves `a x = b` for a symmetric positive definite `a` (`m × m`, column-major; overwritten by its
+/// Cholesky factor in the lower triangle), `b` overwritten by `x`. False where `a` is not positive definite.
+fn cholesky_solve(a: &mut [f64], m: usize, b: &mut [f64]) -> bool {
+    for j in 0..m {
+        let mut d = a[j * m + j];
+        for k in 0..j {
+            d -= a[k * m + j] * a[k * m + j];
+        }
+        if !(d > 0.0 && d.is_finite()) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[j * m + j] = d;
+        for i in j + 1..m {
+            let mut s = a[j * m + i];
+            for k in 0..j {
+                s -= a[k * m + i] * a[k * m + j];
+            }
+            a[j * m + i] = s / d;
+        }
+    }
+    for i in 0..m {
+        let mut s = b[i];
+        for k in 0..i {
+            s -= a[k * m + i] * b[k];
+        }
+        b[i] = s / a[i * m + i];
+    }
+    for i in (0..m).rev() {
+        let mut s = b[i];
+        for k in i + 1..m {
+            s -= a[i * m + k] * b[k];
+        }
+        b[i] = s / a[i * m + i];
+    }
+    true
 }
 
 /// The problem as argmin sees it.
@@ -604,6 +883,89 @@ mod tests {
             let rel = (&fd - &cd).norm() / (cd.norm() + 1e-9);
             prop_assert!(rel < 0.3, "relative Frobenius error {rel}");
         }
+    }
+
+    #[test]
+    fn cholesky_solves_a_positive_definite_system_and_refuses_an_indefinite_one() {
+        // A = BᵀB + I for a fixed B: positive definite; x known, b = A x.
+        let m = 7;
+        let bm = DMatrix::from_fn(9, m, |i, j| ((i * 7 + j * 3) % 11) as f64 / 5.0 - 1.0);
+        let a = bm.transpose() * &bm + DMatrix::identity(m, m);
+        let x = DVector::from_fn(m, |i, _| i as f64 - 3.0);
+        let b = &a * &x;
+        let (mut aa, mut bb) = (a.as_slice().to_vec(), b.as_slice().to_vec());
+        assert!(cholesky_solve(&mut aa, m, &mut bb));
+        for i in 0..m {
+            assert!((bb[i] - x[i]).abs() < 1e-9, "x[{i}] = {} expected {}", bb[i], x[i]);
+        }
+        let mut ind = vec![1.0, 2.0, 2.0, 1.0]; // eigenvalues 3 and -1
+        assert!(!cholesky_solve(&mut ind, 2, &mut [1.0, 1.0]));
+    }
+
+    /// The positions of a rollout against those of a known control sequence, plus a small regularization.
+    struct Track {
+        target: Vec<State>,
+    }
+    impl Objective for Track {
+        fn rows(&self, n: usize) -> usize {
+            4 * n
+        }
+        fn residuals(&self, params: &[f64], _c: &[Control], states: &[State], out: &mut [f64]) {
+            for (i, (s, t)) in states.iter().zip(&self.target).enumerate() {
+                out[4 * i] = s.x - t.x;
+                out[4 * i + 1] = s.y - t.y;
+                out[4 * i + 2] = 1e-3 * params[2 * i];
+                out[4 * i + 3] = 1e-3 * params[2 * i + 1];
+            }
+        }
+    }
+
+    #[test]
+    fn the_engines_gauss_newton_reaches_argmins_minimum() {
+        let cfg = crate::OptimizerConfig::defaults().solver;
+        let n = 20;
+        let model = || Box::new(KinematicBicycle::new(0.05, 0.324, 0.499));
+        let s0 = State { vx: 1.5, ..State::default() };
+        // The target: a rollout of a curving, accelerating control sequence.
+        let truth: Vec<f64> = (0..n).flat_map(|i| [0.3 + 0.02 * i as f64, 0.6 - 0.05 * i as f64]).collect();
+        let mut e = Engine::new(model(), 4);
+        e.history = [[s0; HISTORY]];
+        e.begin();
+        e.evaluate(&AllStates, &MAP, Horizon::per_step(n), &truth, 10).unwrap();
+        let target = e.best_states[..n].to_vec();
+        let obj = Track { target };
+        let p0 = vec![0.0; 2 * n];
+        let run = |method| {
+            let mut e = Engine::new(model(), 4);
+            e.history = [[s0; HISTORY]];
+            let c = SolverConfig { method, max_iterations: 20, ..cfg };
+            let s = e.solve(&obj, MAP, Horizon::per_step(n), &p0, &c).unwrap();
+            (s, e.best_params[..2 * n].to_vec())
+        };
+        let (own, own_p) = run(SolverMethod::GaussNewton);
+        let (arg, _) = run(SolverMethod::Argmin);
+        let start: f64 = {
+            let mut e = Engine::new(model(), 4);
+            e.history = [[s0; HISTORY]];
+            e.begin();
+            e.evaluate(&obj, &MAP, Horizon::per_step(n), &p0, 10).unwrap();
+            e.best_cost
+        };
+        // Both bring the cost down by orders of magnitude, to the same minimum (within 1 %).
+        assert!(
+            own.cost < 1e-3 * start && arg.cost < 1e-3 * start,
+            "start {start} own {} argmin {}",
+            own.cost,
+            arg.cost
+        );
+        assert!(own.cost <= 1.01 * arg.cost + 1e-9, "own {} argmin {}", own.cost, arg.cost);
+        // The controls found are those of the target (up to the regularization's pull).
+        for (i, (a, b)) in own_p.iter().zip(&truth).enumerate() {
+            assert!((a - b).abs() < 0.05, "parameter {i}: {a} expected {b}");
+        }
+        // At most three model calls an iteration: the Jacobian and one or two line-search batches.
+        assert!(own.evaluations <= 3 * own.iterations, "{own:?}");
+        assert_eq!(own.status, PlanStatus::Ok);
     }
 
     #[test]

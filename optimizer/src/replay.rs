@@ -3,7 +3,8 @@
 //!
 //! - Path following: state histories recorded along the figure 8 (the sim plant driven by the bicycle
 //!   follower for one lap at [`SPEED`], from rest; the first 2 s are skipped), replayed in order one τ apart,
-//!   so each cycle is warm-started from the previous one exactly as in the real loop ([`Replay`]).
+//!   so each cycle is warm-started from the previous one exactly as in the real loop, with its first
+//!   [`COMMITTED`] steps committed to the previous plan's controls as the live loop commits them ([`Replay`]).
 //! - Optimal connectivity: the U-turn (0, 0, π/2) → [`GOAL`] at rest, one history per replan every
 //!   [`CONNECT_EVERY`] periods, recorded from the plant driven by the bicycle connector ([`record_u_turn`]);
 //!   [`connect_times`] replays them (the first plan of each run is the cold start).
@@ -31,6 +32,9 @@ pub const TAU_NS: u64 = 50_000_000;
 pub const SPEED: f64 = 2.0;
 /// The connector's goal: (−5, 0, 3π/2) at rest.
 pub const GOAL: Goal = Goal { x: -5.0, y: 0.0, theta: 3.0 * std::f64::consts::PI / 2.0, v: 0.0 };
+/// Steps each replayed path-following cycle commits (from the previous plan), as the live loop does with the
+/// default car: the state is 30 ms old when it arrives, and the plan reaches the executor a solve later.
+pub const COMMITTED: usize = 2;
 /// The connector replans every this many periods (0.2 s).
 pub const CONNECT_EVERY: usize = 4;
 
@@ -102,6 +106,7 @@ pub struct Replay {
     hists: Vec<[State; HISTORY]>,
     k: usize,
     plan: Plan,
+    committed: [Control; COMMITTED],
 }
 
 impl Replay {
@@ -112,7 +117,7 @@ impl Replay {
         hists: &[[State; HISTORY]],
     ) -> Self {
         let follower = PathFollower::new(model, path.clone(), SPEED, cfg).expect("path follower");
-        Self { follower, hists: hists.to_vec(), k: 0, plan: Plan::new() }
+        Self { follower, hists: hists.to_vec(), k: 0, plan: Plan::new(), committed: [Control::default(); COMMITTED] }
     }
 
     /// The next cycle, one τ after the last (wrapping to the start: a cold start again every lap). Returns
@@ -121,6 +126,10 @@ impl Replay {
         let i = self.k % self.hists.len();
         if i == 0 {
             self.follower.reset();
+        } else if self.plan.controls.len() > COMMITTED {
+            // The previous plan began one τ ago: its controls 1.. are the ones in force now.
+            self.committed.copy_from_slice(&self.plan.controls[1..=COMMITTED]);
+            self.follower.commit(None, &self.committed);
         }
         let t = 1_000_000_000 + self.k as u64 * TAU_NS;
         self.follower.plan(&self.hists[i], t, &mut self.plan).expect("follow plan");
