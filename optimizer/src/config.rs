@@ -117,6 +117,10 @@ pub struct ConnectConfig {
     pub n_search_step: usize,
     pub max_knots: usize,
     pub cold_horizons_s: Vec<f64>,
+    /// Real-time iteration for the connector too: a warm replan's solves (its warm horizons and its fresh arc
+    /// seed) stop at `[optimizer.solver] warm_max_iterations`. Off by default: measured, it lengthens the
+    /// time to the goal by about half (optimizer/README.md "Solver").
+    pub warm_iterations: bool,
     pub w_position: f64,
     pub w_heading: f64,
     pub w_speed: f64,

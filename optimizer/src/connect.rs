@@ -317,16 +317,11 @@ impl Planner for Connector {
         for idx in 0..self.cand_n.len() {
             let (n, is_warm) = self.cand_n[idx];
             let hz = Horizon::with_max_knots(n, self.cfg.max_knots);
-            let solver = match warm {
-                Some(k) if is_warm => {
-                    self.warm_seed(k, hz);
-                    self.solver.warm()
-                }
-                _ => {
-                    self.arc_seed(&xi, hz);
-                    self.solver
-                }
-            };
+            match warm {
+                Some(k) if is_warm => self.warm_seed(k, hz),
+                _ => self.arc_seed(&xi, hz),
+            }
+            let solver = if warm.is_some() && self.cfg.warm_iterations { self.solver.warm() } else { self.solver };
             let solved = match self.engine.solve(&obj, self.map, hz, &self.start[..hz.params()], &solver) {
                 Ok(s) => s,
                 Err(e) => {

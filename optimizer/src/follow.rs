@@ -45,7 +45,7 @@ use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{FollowConfig, FollowObjectiveKind, LimitsConfig, OptimizerConfig, SolverConfig};
-use crate::nls::{shift_params, Engine, Horizon, Mapping, Objective, Solved};
+use crate::nls::{resample_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::reference::path_speed_at;
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
 
@@ -309,15 +309,13 @@ impl PathFollower {
     /// shifted into `params`.
     fn warm_start(&mut self, t_origin_ns: u64) -> bool {
         let Some(prev) = self.prev_t_ns else { return false };
-        if t_origin_ns < prev {
+        // The shift in steps, fractional: a replan can come less than a step after the last (a new state
+        // estimate every 5 ms), and its first free step can start up to a step earlier (one fewer committed).
+        let d = (t_origin_ns as f64 - prev as f64) / (self.tau_s * 1e9);
+        if !(-1.0..self.n as f64).contains(&d) {
             return false;
         }
-        let tau_ns = self.tau_s * 1e9;
-        let k = ((t_origin_ns - prev) as f64 / tau_ns).round() as usize;
-        if k >= self.n {
-            return false;
-        }
-        shift_params(&mut self.params, k);
+        resample_params(&mut self.params, d);
         let clip = self.solver.param_clip;
         for p in self.params.iter_mut() {
             *p = p.clamp(-clip, clip);
@@ -595,18 +593,26 @@ mod tests {
         let t0 = 5_000_000_000u64;
         f.plan(&on_path(&path, 1.0, 2.0, 0.0), t0, &mut plan).unwrap();
         let solved = f.params().to_vec();
-        // 3 steps later (2.9 τ rounds to 3).
-        assert!(f.warm_start(t0 + 3 * TAU_NS - TAU_NS / 10));
+        // 3 steps later: the plan moved 3 pairs earlier, padded with its last pair.
+        assert!(f.warm_start(t0 + 3 * TAU_NS));
         let n = f.horizon_steps();
         let w = f.params();
         assert_eq!(&w[..2 * (n - 3)], &solved[6..]);
         for i in n - 3..n {
             assert_eq!(&w[2 * i..2 * i + 2], &solved[2 * n - 2..]);
         }
-        // Too late (a whole horizon) or going back in time: cold start.
+        // A replan a tenth of a step later: each pair a tenth of the way to the next.
+        f.prev_t_ns = Some(t0);
+        f.params.copy_from_slice(&solved);
+        assert!(f.warm_start(t0 + TAU_NS / 10));
+        for i in 0..n - 1 {
+            let expect = solved[2 * i] + 0.1 * (solved[2 * i + 2] - solved[2 * i]);
+            assert!((f.params()[2 * i] - expect).abs() < 1e-9, "pair {i}");
+        }
+        // Too late (a whole horizon) or more than a step back in time: cold start.
         assert!(!f.warm_start(t0 + 3 * TAU_NS + n as u64 * TAU_NS));
         f.prev_t_ns = Some(t0);
-        assert!(!f.warm_start(t0 - 1));
+        assert!(!f.warm_start(t0 - TAU_NS - 1));
         // A cold start asks for the reference speed and the path's curvature.
         f.cold_start();
         let c = f.map.control(f.params()[0], f.params()[1]);

@@ -518,7 +518,7 @@ impl Engine {
             }
             let slope: f64 = 2.0 * self.grad[..m].iter().zip(&self.step[..m]).map(|(g, d)| g * d).sum::<f64>();
             // 3. The line search: `trials` step lengths 1, ρ, ρ², … in one call (a second call further down
-            // if none decreases enough); the lowest cost that passes Armijo is taken.
+            // if none decreases enough); the longest that passes Armijo is taken.
             let mut taken = None;
             for round in 0..2 {
                 if self.evaluations >= cfg.max_evaluations {
@@ -538,13 +538,10 @@ impl Engine {
                         return PlanStatus::MaxIterations;
                     }
                 };
-                for t in 0..trials {
-                    let a = a0 * cfg.backtrack_rho.powi(t as i32);
-                    let armijo = costs[t] <= cost0 + cfg.armijo_c * a * slope;
-                    if armijo && taken.is_none_or(|(_, c)| costs[t] < c) {
-                        taken = Some((t, costs[t]));
-                    }
-                }
+                // As a sequential backtracking search would: the longest step that passes.
+                taken = (0..trials)
+                    .find(|&t| costs[t] <= cost0 + cfg.armijo_c * a0 * cfg.backtrack_rho.powi(t as i32) * slope)
+                    .map(|t| (t, costs[t]));
                 if let Some((t, cost)) = taken {
                     x.copy_from_slice(&cand[t * m..(t + 1) * m]);
                     if (cost0.sqrt() - cost.sqrt()).abs() < cfg.tolerance {
@@ -733,6 +730,41 @@ impl<O: Objective> Jacobian for Nls<'_, O> {
 
     fn jacobian(&self, p: &DVector<f64>) -> Result<DMatrix<f64>, ArgminError> {
         self.eng.borrow_mut().jacobian(self.obj, &self.map, self.hz, p.as_slice(), self.h)
+    }
+}
+
+/// Resamples a plan's parameter pairs at steps `i + d` for a shift `d` that may be fractional or negative
+/// (a replan less than a step after the last, or a plan that starts earlier because fewer of its steps are
+/// committed), interpolating linearly between pairs and holding the first and last pair beyond the ends.
+/// In place, no allocation. `d` a whole number is [`shift_params`].
+pub fn resample_params(params: &mut [f64], d: f64) {
+    let n = params.len() / 2;
+    if n == 0 || d == 0.0 || !d.is_finite() {
+        return;
+    }
+    let at = |params: &[f64], i: usize, c: usize| -> f64 {
+        let f = (i as f64 + d).clamp(0.0, (n - 1) as f64);
+        let j = (f.floor() as usize).min(n - 1);
+        let t = f - j as f64;
+        let a = params[2 * j + c];
+        if t == 0.0 || j + 1 >= n {
+            a
+        } else {
+            a + t * (params[2 * (j + 1) + c] - a)
+        }
+    };
+    // A positive shift reads at or after the step it writes (ascending is safe in place), a negative one
+    // at or before it (descending).
+    if d > 0.0 {
+        for i in 0..n {
+            let (p, q) = (at(params, i, 0), at(params, i, 1));
+            (params[2 * i], params[2 * i + 1]) = (p, q);
+        }
+    } else {
+        for i in (0..n).rev() {
+            let (p, q) = (at(params, i, 0), at(params, i, 1));
+            (params[2 * i], params[2 * i + 1]) = (p, q);
+        }
     }
 }
 
@@ -1000,6 +1032,24 @@ mod tests {
         let mut out = vec![0.0; 24];
         hz.expand(&kp, &mut out);
         assert_eq!(out, kp);
+    }
+
+    #[test]
+    fn resampling_interpolates_fractional_shifts_and_matches_whole_ones() {
+        let orig: Vec<f64> = (0..10).map(f64::from).collect(); // pairs (0,1) (2,3) (4,5) (6,7) (8,9)
+        for k in [1usize, 2, 4] {
+            let (mut a, mut b) = (orig.clone(), orig.clone());
+            shift_params(&mut a, k);
+            resample_params(&mut b, k as f64);
+            assert_eq!(a, b, "shift {k}");
+        }
+        let mut p = orig.clone();
+        resample_params(&mut p, 0.25);
+        assert_eq!(p, [0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5, 8.0, 9.0]);
+        // A negative shift holds the first pair before the start.
+        let mut p = orig.clone();
+        resample_params(&mut p, -0.5);
+        assert_eq!(p, [0.0, 1.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
     }
 
     #[test]

@@ -464,18 +464,6 @@ fn schedstat_ns(pid: i32) -> Res<u64> {
     Ok(sum)
 }
 
-/// CPU time of a process [ns] from `/proc/<pid>/stat` (utime + stime, clock ticks).
-fn stat_ns(pid: i32) -> Res<u64> {
-    let p = format!("/proc/{pid}/stat");
-    let s = std::fs::read_to_string(&p).map_err(|e| format!("{p}: {e}"))?;
-    let rest = &s[s.rfind(')').ok_or(format!("{p}: {s:?}"))? + 1..];
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks = |i: usize| f.get(i).and_then(|x| x.parse::<u64>().ok()).ok_or(format!("{p}: field {}", i + 3));
-    // SAFETY: sysconf has no preconditions.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
-    Ok((ticks(11)? + ticks(12)?) * 1_000_000_000 / hz)
-}
-
 /// The sensor sample of a car driving `path` at `speed` m/s, `t_s` after the start.
 fn sensor_sample(path: &Path, speed: f64, seq: u64, t_s: f64, now: u64) -> SensorSample {
     let s = speed * t_s;
@@ -561,7 +549,7 @@ fn idle_cpu(o: &Options, path: &Path) -> Res<(f64, f64)> {
             let (mut a, mut b) = (0, 0);
             for &p in &pids {
                 a += schedstat_ns(p)?;
-                b += stat_ns(p)?;
+                b += crate::taps::cpu_time_ns(p)?;
             }
             Ok((MonotonicClock::now(), a, b))
         };

@@ -5,7 +5,10 @@
 //! estimate published), `optimizer` (estimate → plan), `updater` (plan → queue), `executor` (queue published
 //! → used by the executor's period), `serial_write` (period wake-up → frames written). Beside them: the
 //! optimizer's solve time and iterations, the control queue's depth and staleness, the executor's period
-//! jitter and watchdog state, telemetry and ground-truth rates.
+//! jitter and watchdog state, telemetry and ground-truth rates, and the whole pipeline: each queue's first
+//! serial write traced back by sequence number (actuation → queue → plan → estimate → sensor sample) to the
+//! measurement it was computed from (`pipeline.end_to_end_ms`), and the same from the sample's publication
+//! less the plan's solve time (`pipeline.overhead_ms`: what the processes and their hops add).
 
 use std::collections::VecDeque;
 
@@ -102,6 +105,37 @@ pub struct QueueReport {
     pub staleness_s: f64,
 }
 
+/// The pipeline, per control queue at its first use by the executor [ms].
+#[derive(Debug, Clone, Serialize)]
+pub struct PipelineReport {
+    /// Sensor measurement → the serial write of the first period that used a control computed from it.
+    pub end_to_end_ms: Summary,
+    /// Sensor sample published → that serial write, less the plan's solve time.
+    pub overhead_ms: Summary,
+}
+
+/// The most recent messages of one stage by sequence number (for tracing provenance), bounded.
+#[derive(Debug, Clone, Default)]
+struct Trail {
+    /// `(seq, src_seq, time a, time b)`.
+    items: VecDeque<(u64, u64, u64, u64)>,
+}
+
+impl Trail {
+    const LEN: usize = 512;
+
+    fn push(&mut self, seq: u64, src_seq: u64, a: u64, b: u64) {
+        if self.items.len() == Self::LEN {
+            self.items.pop_front();
+        }
+        self.items.push_back((seq, src_seq, a, b));
+    }
+
+    fn get(&self, seq: u64) -> Option<(u64, u64, u64)> {
+        self.items.iter().rev().find(|i| i.0 == seq).map(|i| (i.1, i.2, i.3))
+    }
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct ExecutorReport {
     pub jitter_ms: Summary,
@@ -122,6 +156,9 @@ pub struct Report {
     pub optimizer: Option<OptimizerReport>,
     pub queue: Option<QueueReport>,
     pub executor: Option<ExecutorReport>,
+    pub pipeline: Option<PipelineReport>,
+    /// Each process's CPU share over the last report period (filled by the caller, which knows the pids).
+    pub cpu: Vec<crate::taps::ProcessCpu>,
     pub nodes_alive: Vec<String>,
     pub nodes_dead: Vec<String>,
 }
@@ -144,6 +181,13 @@ pub struct MonitorCore {
     truth: Window,
     last_queue: Option<ControlQueue>,
     last_act: Option<Actuation>,
+    /// Provenance trails: sensor `(seq, -, t_meas, t_pub)`, estimate `(seq, sensor seq, -, -)`, plan
+    /// `(seq, estimate seq, solve_ns, -)`, queue `(seq, plan seq, -, -)`.
+    trails: [Trail; 4],
+    /// The queue whose first use was traced last.
+    traced_queue: Option<u64>,
+    end_to_end_ms: Window,
+    overhead_ms: Window,
     scratch: Vec<f64>,
 }
 
@@ -193,33 +237,48 @@ impl MonitorCore {
             truth: win(),
             last_queue: None,
             last_act: None,
+            trails: Default::default(),
+            traced_queue: None,
+            end_to_end_ms: win(),
+            overhead_ms: win(),
             scratch: Vec::new(),
         }
     }
 
     pub fn on_sensor(&mut self, m: &SensorSample, now: u64) {
         self.sensor.push(now, lat_ms(m.t_pub_ns, m.t_meas_ns));
+        self.trails[0].push(m.seq, 0, m.t_meas_ns, m.t_pub_ns);
     }
     pub fn on_state(&mut self, m: &StateEstimate, now: u64) {
         if m.flags & estimate_flags::VALID != 0 {
             self.estimator.push(now, lat_ms(m.t_pub_ns, m.src_t_ns));
         }
+        self.trails[1].push(m.seq, m.src_seq, 0, 0);
     }
     pub fn on_plan(&mut self, m: &ControlPlan, now: u64) {
         self.optimizer.push(now, lat_ms(m.t_pub_ns, m.src_t_ns));
         self.solve_ms.push(now, m.solve_ns as f64 * MS);
         self.iterations.push(now, m.iterations as f64);
+        self.trails[2].push(m.seq, m.src_seq, m.solve_ns, 0);
     }
     pub fn on_queue(&mut self, m: &ControlQueue, now: u64) {
         // A queue made from a plan has a plan as source; teleop's have none (src_t_ns = 0).
         if m.src_t_ns != 0 {
             self.updater.push(now, lat_ms(m.t_pub_ns, m.src_t_ns));
+            self.trails[3].push(m.seq, m.src_seq, 0, 0);
         }
         self.last_queue = Some(*m);
     }
     pub fn on_actuation(&mut self, m: &Actuation, now: u64) {
         if m.mode != BRAKE && m.src_t_ns != 0 {
             self.executor.push(now, lat_ms(m.t_wake_ns, m.src_t_ns));
+            if self.traced_queue != Some(m.src_seq) {
+                self.traced_queue = Some(m.src_seq);
+                if let Some((meas, publ, solve)) = self.trace(m.src_seq) {
+                    self.end_to_end_ms.push(now, lat_ms(m.t_ns, meas));
+                    self.overhead_ms.push(now, lat_ms(m.t_ns, publ) - solve as f64 * MS);
+                }
+            }
         }
         self.serial_write.push(now, lat_ms(m.t_ns, m.t_wake_ns));
         self.jitter_ms.push(now, lat_ms(m.t_wake_ns, m.t_deadline_ns));
@@ -231,6 +290,15 @@ impl MonitorCore {
     }
     pub fn on_truth(&mut self, _m: &GroundTruth, now: u64) {
         self.truth.push(now, 0.0);
+    }
+
+    /// A queue's provenance: (sensor measurement time, sensor publication time, the plan's solve time).
+    fn trace(&self, queue_seq: u64) -> Option<(u64, u64, u64)> {
+        let (plan, _, _) = self.trails[3].get(queue_seq)?;
+        let (estimate, solve, _) = self.trails[2].get(plan)?;
+        let (sensor, _, _) = self.trails[1].get(estimate)?;
+        let (_, meas, publ) = self.trails[0].get(sensor)?;
+        Some((meas, publ, solve))
     }
 
     /// Takes any message of the system (what [`crate::taps::Taps::drain`] hands out).
@@ -285,6 +353,9 @@ impl MonitorCore {
             brake_periods,
             serial_ok: a.serial_ok == 1,
         });
+        let e2e = self.end_to_end_ms.summary(now, &mut scratch);
+        let pipeline = (e2e.count > 0)
+            .then(|| PipelineReport { end_to_end_ms: e2e, overhead_ms: self.overhead_ms.summary(now, &mut scratch) });
         self.scratch = scratch;
         Report {
             t_ns: now,
@@ -295,6 +366,8 @@ impl MonitorCore {
             optimizer,
             queue,
             executor,
+            pipeline,
+            cpu: Vec::new(),
             nodes_alive,
             nodes_dead,
         }
@@ -323,6 +396,31 @@ mod tests {
         let r = w.summary(1_500 * MSN, &mut s);
         assert_eq!(r.count, 100);
         assert_eq!(w.age_s(1_500 * MSN), Some(0.505));
+    }
+
+    #[test]
+    fn the_pipeline_is_traced_from_each_queues_first_use_to_its_sensor_sample() {
+        let mut m = MonitorCore::new(5.0, Nominal { sensor_hz: 200.0, executor_hz: 20.0 });
+        // Sample 7 measured at 1000 ms, published at 1030; estimate 3 from it; plan 5 (solve 4 ms) from the
+        // estimate; queue 9 from the plan; the executor's period at 1052 writes its first control.
+        m.on_sensor(&SensorSample { seq: 7, t_meas_ns: 1_000 * MSN, t_pub_ns: 1_030 * MSN, ..Default::default() }, 0);
+        let e = StateEstimate { seq: 3, src_seq: 7, flags: estimate_flags::VALID, ..Default::default() };
+        m.on_state(&e, 0);
+        m.on_plan(&ControlPlan { seq: 5, src_seq: 3, solve_ns: 4 * MSN, ..Default::default() }, 0);
+        m.on_queue(&ControlQueue { seq: 9, src_seq: 5, src_t_ns: 1, t_pub_ns: 1_040 * MSN, ..Default::default() }, 0);
+        let a = Actuation { mode: DRIVE, src_seq: 9, src_t_ns: 1_040 * MSN, t_ns: 1_052 * MSN, ..Default::default() };
+        m.on_actuation(&a, 1_052 * MSN);
+        // The same queue's later periods are not first uses; a queue with no known plan is not traced.
+        m.on_actuation(&Actuation { t_ns: 1_102 * MSN, ..a }, 1_102 * MSN);
+        m.on_actuation(&Actuation { src_seq: 10, t_ns: 1_152 * MSN, ..a }, 1_152 * MSN);
+        let p = m.report(1_200 * MSN, vec![], vec![]).pipeline.expect("a traced queue");
+        assert_eq!(p.end_to_end_ms.count, 1);
+        assert_eq!(p.end_to_end_ms.p50, 52.0);
+        assert_eq!(p.overhead_ms.p50, 18.0); // 1052 − 1030 − 4
+        assert!(MonitorCore::new(5.0, Nominal { sensor_hz: 200.0, executor_hz: 20.0 })
+            .report(0, vec![], vec![])
+            .pipeline
+            .is_none());
     }
 
     #[test]

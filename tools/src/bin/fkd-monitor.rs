@@ -1,6 +1,7 @@
 //! `fkd-monitor`: subscribes to every service (never slowing a publisher: subscribers overflow safely) and
 //! shows per hop the rate and latency p50 / p99 / max over a sliding window, the optimizer's solve time and
-//! iterations, control-queue depth and staleness, executor jitter and watchdog state, and dead nodes.
+//! iterations, control-queue depth and staleness, executor jitter and watchdog state, dead nodes, the
+//! end-to-end pipeline latency (measurement → serial write) and each process's CPU share.
 
 use std::io::Write;
 use std::sync::atomic::Ordering;
@@ -11,7 +12,7 @@ use fkd_common::cli::{shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
 use fkd_common::ipc;
 use fkd_tools::monitor::{MonitorCore, Nominal, Report};
-use fkd_tools::taps::{nodes, Taps};
+use fkd_tools::taps::{node_pids, nodes, CpuShares, Taps};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -65,6 +66,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let end = args.duration.map(|d| start + s_to_ns(d));
     let period = s_to_ns(args.period);
     let mut next_report = start + period;
+    let mut cpu = CpuShares::default();
     let mut tui = if args.json { None } else { Some(tui::Tui::new()?) };
     let stdout = std::io::stdout();
     while !stop.load(Ordering::Relaxed) {
@@ -76,7 +78,8 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         if now >= next_report {
             next_report += period;
             let (alive, dead) = nodes(p, "fkd-monitor");
-            let report = core.report(now, alive, dead);
+            let mut report = core.report(now, alive, dead);
+            report.cpu = cpu.sample(&node_pids(p, "fkd-monitor"), now);
             match tui.as_mut() {
                 None => {
                     let mut out = stdout.lock();
@@ -175,6 +178,17 @@ mod tui {
                     e.brake_periods,
                     if e.serial_ok { "ok" } else { "DOWN" }
                 ));
+            }
+            if let Some(p) = &r.pipeline {
+                lines.push(format!(
+                    "pipeline (measurement -> serial write): p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms | \
+                     less the solve, from publication: p50 {:.2} ms, p99 {:.2} ms",
+                    p.end_to_end_ms.p50, p.end_to_end_ms.p99, p.end_to_end_ms.max, p.overhead_ms.p50, p.overhead_ms.p99
+                ));
+            }
+            if !r.cpu.is_empty() {
+                let c: Vec<String> = r.cpu.iter().map(|c| format!("{} {:.1} %", c.name, c.percent)).collect();
+                lines.push(format!("CPU (of one core): {}", c.join(", ")));
             }
             lines.push(format!("telemetry {:.1} Hz, ground truth {:.1} Hz", r.telemetry_hz, r.truth_hz));
             lines.push(format!("nodes alive: {}", r.nodes_alive.join(", ")));
