@@ -207,13 +207,13 @@ fn with_a_long_latency_the_committed_controls_keep_the_optimizer_from_weaving() 
         eprintln!("commit {enabled}: {:?}\n{p:?}", run.metrics.laps);
         assert_eq!(run.metrics.laps.len(), 1, "{:?}", run.metrics);
         assert_eq!(p.plan_errors, 0, "{p:?}");
-        // The plan holds the committed steps first, then the 20 free ones: 80 ms from the origin to the
-        // plan's arrival commit 1 to 3 steps of 50 ms.
+        // The plan holds the committed steps first, then the free ones up to the 1 s horizon (20 steps from
+        // the origin state): 80 ms from the origin to the plan's arrival commit 1 to 3 steps of 50 ms.
         let plan = run.trace.last_plan.as_deref().unwrap();
         let per_plan = p.committed_steps as f64 / p.solves as f64;
         if enabled {
             assert!((1.0..=3.0).contains(&per_plan), "{per_plan} committed steps per plan");
-            assert!(plan.len as usize > 20, "last plan {} steps", plan.len);
+            assert_eq!(plan.len, 20, "last plan {} steps", plan.len);
         } else {
             assert_eq!((p.committed_steps, plan.len), (0, 20));
         }
