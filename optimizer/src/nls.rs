@@ -19,14 +19,17 @@
 //! `n = 20`); column `j` is `(r(p + h e_j) − r(p)) / h`. Residuals that do not involve the model (smoothness,
 //! regularization) are differenced the same way (they are exact up to `O(h)`).
 //!
-//! **Solver.** argmin 0.11's `GaussNewtonLS` with `BacktrackingLineSearch` + Armijo over nalgebra
-//! `DVector`/`DMatrix`. Its line search scores a point by `‖r‖` (not `‖r‖²`); its Armijo test uses the
-//! gradient `Jᵀr` (of `½‖r‖²`), which only makes the test stricter by the factor `‖r‖` — harmless with
-//! `c = 1e-4`. The line search has no iteration limit of its own, so the engine counts single rollouts and
-//! stops the solve past `max_evaluations`; whatever happens, the best point ever evaluated is the result.
-//! argmin allocates per iteration (the residual and Jacobian it receives by value, `JᵀJ`, its inverse,
-//! clones of the parameter vector); the engine's own buffers (controls, states, residuals of all
-//! candidates) are allocated once in [`Engine::new`].
+//! **Solvers** (`[optimizer.solver] method`). `"gauss-newton"` (default): the engine's own Gauss-Newton over
+//! buffers allocated once in [`Engine::new`]: an iteration is the Jacobian's batch (candidate 0 is the point
+//! itself) and ONE batched rollout of `line_search_batch` step lengths 1, ρ, ρ², …; the longest that passes
+//! Armijo on Σr² is taken (a second batch further down if none does); `JᵀJ` and `Jᵀr` by dot products over the
+//! Jacobian's contiguous columns, the step by an in-place Cholesky solve. No heap allocation per solve.
+//! `"argmin"`: argmin 0.11's `GaussNewtonLS` with `BacktrackingLineSearch` + Armijo over nalgebra
+//! `DVector`/`DMatrix`, the baseline. Its line search scores a point by `‖r‖` (not `‖r‖²`) with the gradient
+//! `Jᵀr` (of `½‖r‖²`), stricter by the factor `‖r‖`, harmless with `c = 1e-4`; it has no iteration limit of
+//! its own, so the engine counts single rollouts and stops the solve past `max_evaluations`; it allocates per
+//! iteration (the residual and Jacobian it receives by value, `JᵀJ`, its inverse, parameter clones).
+//! Whatever happens, the best point ever evaluated is the result.
 
 use std::cell::RefCell;
 
@@ -152,7 +155,7 @@ pub struct Solved {
     /// Gauss-Newton iterations (Jacobians) done.
     pub iterations: u32,
     pub status: PlanStatus,
-    /// Single rollouts (line-search trials) and batched Jacobian rollouts.
+    /// Model calls: line-search calls (argmin: single trial rollouts; own: batches) and Jacobian batches.
     pub evaluations: u32,
 }
 
