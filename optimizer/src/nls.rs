@@ -739,7 +739,7 @@ impl<O: Objective> Jacobian for Nls<'_, O> {
 /// Resamples a plan's parameter pairs at steps `i + d` for a shift `d` that may be fractional or negative
 /// (a replan less than a step after the last, or a plan that starts earlier because fewer of its steps are
 /// committed), interpolating linearly between pairs and holding the first and last pair beyond the ends.
-/// In place, no allocation. `d` a whole number is [`shift_params`].
+/// In place, no allocation. A whole `d` drops the first `d` pairs and pads with the last one.
 pub fn resample_params(params: &mut [f64], d: f64) {
     let n = params.len() / 2;
     if n == 0 || d == 0.0 || !d.is_finite() {
@@ -768,25 +768,6 @@ pub fn resample_params(params: &mut [f64], d: f64) {
             let (p, q) = (at(params, i, 0), at(params, i, 1));
             (params[2 * i], params[2 * i + 1]) = (p, q);
         }
-    }
-}
-
-/// Shifts a plan's parameters `k` steps earlier (the first `k` controls are in the past), padding with the
-/// last pair; `params` holds `n` pairs.
-pub fn shift_params(params: &mut [f64], k: usize) {
-    let n = params.len() / 2;
-    if n == 0 || k == 0 {
-        return;
-    }
-    let kept = n.saturating_sub(k);
-    if kept > 0 {
-        params.copy_within(2 * k..2 * n, 0);
-    }
-    let last = if kept > 0 { kept - 1 } else { n - 1 };
-    let (lp, lq) = (params[2 * last], params[2 * last + 1]);
-    for i in kept..n {
-        params[2 * i] = lp;
-        params[2 * i + 1] = lq;
     }
 }
 
@@ -1040,12 +1021,6 @@ mod tests {
     #[test]
     fn resampling_interpolates_fractional_shifts_and_matches_whole_ones() {
         let orig: Vec<f64> = (0..10).map(f64::from).collect(); // pairs (0,1) (2,3) (4,5) (6,7) (8,9)
-        for k in [1usize, 2, 4] {
-            let (mut a, mut b) = (orig.clone(), orig.clone());
-            shift_params(&mut a, k);
-            resample_params(&mut b, k as f64);
-            assert_eq!(a, b, "shift {k}");
-        }
         let mut p = orig.clone();
         resample_params(&mut p, 0.25);
         assert_eq!(p, [0.5, 1.5, 2.5, 3.5, 4.5, 5.5, 6.5, 7.5, 8.0, 9.0]);
@@ -1058,12 +1033,12 @@ mod tests {
     #[test]
     fn shift_drops_the_past_and_pads_with_the_last_control() {
         let mut p: Vec<f64> = (0..10).map(f64::from).collect(); // 5 pairs (0,1) (2,3) ... (8,9)
-        shift_params(&mut p, 2);
+        resample_params(&mut p, 2.0);
         assert_eq!(p, [4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0]);
         let mut p: Vec<f64> = (0..10).map(f64::from).collect();
-        shift_params(&mut p, 0);
+        resample_params(&mut p, 0.0);
         assert_eq!(p, (0..10).map(f64::from).collect::<Vec<_>>());
-        shift_params(&mut p, 7);
+        resample_params(&mut p, 7.0);
         assert_eq!(p, [8.0, 9.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0, 8.0, 9.0]);
     }
 }
