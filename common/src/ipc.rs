@@ -17,6 +17,7 @@ use core::fmt::Debug;
 
 use core::time::Duration;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::{Listener, ListenerWaitError};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -24,8 +25,10 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
+use iceoryx2::service::port_factory::PortFactory as _;
 
 use crate::messages::*;
+use crate::producer::ProducerId;
 
 /// A service of the system: its name below the prefix and its buffer sizes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -127,7 +130,41 @@ pub fn node(name: &str, prefix: &str) -> Result<Node, IpcError> {
         .name(&node_name)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
-        .map_err(|e| IpcError::Node { name: name.to_string(), reason: format!("{e:?}") })
+        .map_err(|e| IpcError::Node { name: name.to_string(), reason: format!("{e:?}{}", access_hint()) })
+}
+
+/// Why a node may not be creatable: iceoryx2's files (in `/tmp/iceoryx2`, owner-only) belong to another
+/// account. Only the account that runs the car may use its services (docs/reliability.md).
+fn access_hint() -> String {
+    const ROOT: &str = "/tmp/iceoryx2";
+    match std::fs::read_dir(std::path::Path::new(ROOT).join("nodes")) {
+        Err(e) if e.kind() == std::io::ErrorKind::PermissionDenied => format!(
+            " ({ROOT} belongs to another account: only the account that runs the car's processes may use \
+             their services)"
+        ),
+        _ => String::new(),
+    }
+}
+
+/// `name (pid N)` of the node a publisher `id` belongs to, as far as iceoryx2 still knows them.
+fn node_label(node: &iceoryx2::identifiers::UniqueNodeId, id: ProducerId) -> String {
+    let pid = node.pid::<ipc::Service>().map(|p| p.value()).ok();
+    let mut name = None;
+    let _ = iceoryx2::node::Node::<ipc::Service>::list(Config::global_config(), |state| {
+        if let NodeState::Alive(v) = &state {
+            if v.id() == node {
+                name = v.details().as_ref().map(|d| d.name().to_string());
+                return CallbackProgression::Stop;
+            }
+        }
+        CallbackProgression::Continue
+    });
+    match (name, pid) {
+        (Some(n), Some(p)) => format!("{n} (pid {p})"),
+        (Some(n), None) => n,
+        (None, Some(p)) => format!("a publisher of pid {p}"),
+        (None, None) => format!("publisher {id:x}"),
+    }
 }
 
 /// Opens (or creates) the service of `topic` with the settings every process shares.
@@ -273,6 +310,45 @@ impl<T: TopicType> Sub<T> {
             }
         }
         Ok(())
+    }
+
+    /// The next sample in arrival order, copied out, with the id of the publisher that sent it (for a
+    /// [`crate::producer::ProducerGate`]; [`Sub::publisher_name`] names it).
+    pub fn recv_from(&self) -> Result<Option<(T, ProducerId)>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => Ok(Some((*sample.payload(), sample.header().publisher_id().value()))),
+            Ok(None) => Ok(None),
+            Err(e) => Err(IpcError::Receive { service: self.service.clone(), reason: format!("{e:?}") }),
+        }
+    }
+
+    /// The node and process of publisher `id` on this service, as `name (pid N)`, for a log line: `None`
+    /// once the publisher is gone. Allocates; not for a control loop's every period.
+    pub fn publisher_name(&self, id: ProducerId) -> Option<String> {
+        let mut name = None;
+        self._factory.dynamic_config().list_publishers(|p| {
+            if p.publisher_id.value() == id {
+                name = Some(node_label(&p.node_id, id));
+                return CallbackProgression::Stop;
+            }
+            CallbackProgression::Continue
+        });
+        name
+    }
+
+    /// [`Sub::publisher_name`], or `publisher <id> (gone)` once it left: for a log line.
+    pub fn publisher_label(&self, id: ProducerId) -> String {
+        self.publisher_name(id).unwrap_or_else(|| format!("publisher {id:x} (gone)"))
+    }
+
+    /// Every publisher on this service now, named as [`Sub::publisher_name`] (for the monitor).
+    pub fn publishers(&self) -> Vec<String> {
+        let mut names = Vec::new();
+        self._factory.dynamic_config().list_publishers(|p| {
+            names.push(node_label(&p.node_id, p.publisher_id.value()));
+            CallbackProgression::Continue
+        });
+        names
     }
 
     /// The next sample in arrival order, copied out.

@@ -7,6 +7,7 @@ pub mod config;
 pub mod geometry;
 pub mod ipc;
 pub mod messages;
+pub mod producer;
 pub mod record;
 pub mod vesc;
 

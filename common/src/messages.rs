@@ -199,8 +199,40 @@ pub struct ControlQueue {
     pub t_start_ns: u64,
     pub dt_ns: u64,
     pub len: u32,
-    pub _pad: u32,
+    /// Who the producer is ([`queue_source`]): the executor follows one producer at a time, and an
+    /// operator's queue takes over from autonomy at once (`fkd_common::producer`). Not recorded: the
+    /// actuation record says which source was followed.
+    pub source: u32,
     pub controls: [Control; MAX_STEPS],
+}
+
+/// Who publishes a control queue ([`ControlQueue::source`]); a higher value takes over from a lower one at
+/// once, an equal or lower one only after the followed producer fell silent (`fkd_common::producer`).
+pub mod queue_source {
+    /// Not said (an older or foreign producer): ranked with autonomy.
+    pub const UNSPECIFIED: u32 = 0;
+    /// The updater: plans of the optimizer.
+    pub const AUTONOMY: u32 = 1;
+    /// A human at the controls (fkd-teleop, fkd-const-control): takes over from autonomy at once.
+    pub const OPERATOR: u32 = 2;
+
+    /// The rank a source competes with: unknown values count as [`UNSPECIFIED`].
+    pub fn rank(source: u32) -> u32 {
+        match source {
+            OPERATOR => 2,
+            _ => 1,
+        }
+    }
+
+    /// A short name for logs and the monitor.
+    pub fn name(source: u32) -> &'static str {
+        match source {
+            AUTONOMY => "autonomy",
+            OPERATOR => "operator",
+            UNSPECIFIED => "unspecified",
+            _ => "unknown",
+        }
+    }
 }
 
 impl Default for ControlQueue {
@@ -213,7 +245,7 @@ impl Default for ControlQueue {
             t_start_ns: 0,
             dt_ns: 0,
             len: 0,
-            _pad: 0,
+            source: queue_source::UNSPECIFIED,
             controls: [Control::default(); MAX_STEPS],
         }
     }
@@ -280,7 +312,12 @@ pub struct Actuation {
     pub mode: u8,
     /// 1 when the serial port was written successfully this period.
     pub serial_ok: u8,
-    pub _pad: [u8; 6],
+    /// The [`queue_source`] of the producer the executor follows (`UNSPECIFIED` before the first queue).
+    pub source: u8,
+    /// How many times the executor changed the producer it follows (wrapping): a change between two
+    /// actuations is a hand-over, which the executor also logs with the new producer's node.
+    pub handovers: u8,
+    pub _pad: [u8; 4],
 }
 
 /// The simulator's ground truth (for evaluation only, never for control).
@@ -402,6 +439,9 @@ mod tests {
         assert_eq!(core::mem::offset_of!(SensorSample, t_meas_ns), 8);
         assert_eq!(core::mem::offset_of!(SensorSample, state), 24);
         assert_eq!(core::mem::offset_of!(ControlQueue, controls), 56);
+        assert_eq!(core::mem::offset_of!(ControlQueue, source), 52);
+        assert_eq!(core::mem::offset_of!(Actuation, source), 106);
+        assert_eq!(core::mem::offset_of!(Actuation, handovers), 107);
         assert_eq!(core::mem::offset_of!(ControlPlan, controls), 80);
         assert_eq!(core::mem::offset_of!(StateEstimate, flags), 88);
     }

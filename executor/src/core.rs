@@ -4,6 +4,8 @@
 use fkd_common::actuation_mode::{BRAKE, DRIVE, HOLD};
 use fkd_common::clock::s_to_ns;
 use fkd_common::config::Calibration;
+use fkd_common::producer::{Admission, ProducerGate, ProducerId};
+use fkd_common::queue_source;
 use fkd_common::vesc::{Packet, MAX_FRAME};
 use fkd_common::{Actuation, Control, ControlQueue};
 use serde::Deserialize;
@@ -14,7 +16,10 @@ use serde::Deserialize;
 pub struct ExecutorConfig {
     pub rate_hz: f64,
     pub max_staleness_s: f64,
-    /// A queue published longer ago than this is not followed (its producer is gone or stuck).
+    /// A queue published longer ago than its producer's rhythm allows (twice the longest of its recent
+    /// publication intervals, at least `min_queue_age_s`, at most `max_queue_age_s`) is not followed: its
+    /// producer is gone or stuck, and the watchdog brakes at once.
+    pub min_queue_age_s: f64,
     pub max_queue_age_s: f64,
     pub brake_current_a: f64,
     pub v_min_mps: f64,
@@ -43,6 +48,7 @@ impl ExecutorConfig {
         let positive = [
             ("executor.rate_hz", self.rate_hz),
             ("executor.max_staleness_s", self.max_staleness_s),
+            ("executor.min_queue_age_s", self.min_queue_age_s),
             ("executor.max_queue_age_s", self.max_queue_age_s),
             ("executor.max_accel_mps2", self.max_accel_mps2),
             ("executor.max_decel_mps2", self.max_decel_mps2),
@@ -62,6 +68,13 @@ impl ExecutorConfig {
                 key: "executor.brake_current_a",
                 value: self.brake_current_a,
                 expected: "expected a finite number >= 0",
+            });
+        }
+        if self.min_queue_age_s > self.max_queue_age_s {
+            return Err(ExecutorParamError {
+                key: "executor.min_queue_age_s",
+                value: self.min_queue_age_s,
+                expected: "expected min_queue_age_s <= max_queue_age_s",
             });
         }
         if !(self.v_min_mps <= 0.0 && self.v_max_mps > 0.0) {
@@ -86,13 +99,25 @@ pub struct ExecutorCore {
     cal: Calibration,
     period_s: f64,
     max_staleness_ns: u64,
+    min_queue_age_ns: u64,
     max_queue_age_ns: u64,
+    /// The followed queues' publication times seen, for the producer's rhythm: the last one and the
+    /// intervals between the last [`GAPS`] distinct ones.
+    last_pub_ns: Option<u64>,
+    gaps: [u64; GAPS],
+    gap_next: usize,
     /// The last valid control, the end of its slot, and its provenance.
     last_valid: Option<LastValid>,
     v_prev: f64,
     steer_prev: f64,
     seq: u64,
+    /// Which publisher on `queue` is followed (one at a time), and its source.
+    gate: ProducerGate,
+    source: u32,
 }
+
+/// Publication intervals the queue-age limit is taken over.
+const GAPS: usize = 16;
 
 #[derive(Debug, Clone, Copy)]
 struct LastValid {
@@ -108,31 +133,84 @@ impl ExecutorCore {
         Self {
             period_s: 1.0 / cfg.rate_hz,
             max_staleness_ns: s_to_ns(cfg.max_staleness_s),
+            min_queue_age_ns: s_to_ns(cfg.min_queue_age_s),
             max_queue_age_ns: s_to_ns(cfg.max_queue_age_s),
+            last_pub_ns: None,
+            gaps: [0; GAPS],
+            gap_next: 0,
             cfg,
             cal,
             last_valid: None,
             v_prev: 0.0,
             steer_prev: 0.0,
             seq: 0,
+            // A producer silent for longer than a queue is followed may be replaced: whatever it sent last
+            // is no longer driven anyway.
+            gate: ProducerGate::new(s_to_ns(cfg.max_queue_age_s)),
+            source: queue_source::UNSPECIFIED,
         }
+    }
+
+    /// Whether a well-formed queue of publisher `from`, received at `now_ns`, is to be followed: one
+    /// producer at a time, an operator's queue taking over from autonomy at once, any other producer only
+    /// after the followed one was silent for `max_queue_age` (`fkd_common::producer`). The caller keeps
+    /// the queue only when this is accepted, and logs take-overs and ignored producers.
+    pub fn admit(&mut self, queue: &ControlQueue, from: ProducerId, now_ns: u64) -> Admission {
+        let a = self.gate.admit(from, queue_source::rank(queue.source), now_ns);
+        if a.accepted() {
+            self.source = queue.source;
+        }
+        a
+    }
+
+    /// The producer gate on `queue` (followed producer, counts).
+    pub fn gate(&self) -> &ProducerGate {
+        &self.gate
     }
 
     pub fn config(&self) -> &ExecutorConfig {
         &self.cfg
     }
 
+    /// How old a queue may be and still be followed: twice the longest of the producer's recent
+    /// publication intervals (as the executor saw them, so at least about a period), within
+    /// `[min_queue_age, max_queue_age]`. A producer that replans every few milliseconds is declared gone
+    /// after `min_queue_age` (0.1 s by default), a slow one (the connector, a 0.1 s replan period) is
+    /// given up to `max_queue_age`.
+    pub fn queue_age_limit_ns(&self) -> u64 {
+        let longest = self.gaps.iter().copied().max().unwrap_or(0);
+        longest.saturating_mul(2).clamp(self.min_queue_age_ns, self.max_queue_age_ns)
+    }
+
+    fn observe(&mut self, q: &ControlQueue) {
+        match self.last_pub_ns {
+            Some(t) if q.t_pub_ns > t => {
+                self.gaps[self.gap_next] = q.t_pub_ns - t;
+                self.gap_next = (self.gap_next + 1) % GAPS;
+                self.last_pub_ns = Some(q.t_pub_ns);
+            }
+            Some(_) => {}
+            None => self.last_pub_ns = Some(q.t_pub_ns),
+        }
+    }
+
     /// Decides the actuation of the period whose deadline is `deadline_ns`, woken at `now_ns`, from the
     /// newest control queue (if any). `t_ns` is set to `now_ns`; the caller stamps it again once written.
     ///
-    /// - a queue published more than `max_queue_age` before the deadline is ignored: a producer that died or
-    ///   hangs is not followed to the end of its last queue (plans cover 1 s; the watchdog must act sooner);
+    /// - a queue published longer ago than [`Self::queue_age_limit_ns`] before the deadline is not followed
+    ///   and the watchdog brakes at once: its producer died or hangs, and holding its last control would
+    ///   drive blind (plans cover 1 s; the watchdog must act within a fraction of that);
     /// - a finite control in the slot that contains the deadline → DRIVE with it;
-    /// - none, but the last valid slot ended no more than `max_staleness` ago → HOLD the last control;
+    /// - none in a fresh queue (it ran out, or starts later), but the last valid slot ended no more than
+    ///   `max_staleness` ago → HOLD the last control;
     /// - otherwise → BRAKE with the servo centred (the watchdog), until fresh controls arrive.
     pub fn step(&mut self, queue: Option<&ControlQueue>, deadline_ns: u64, now_ns: u64) -> Actuation {
-        let fresh = |q: &&ControlQueue| deadline_ns.saturating_sub(q.t_pub_ns) <= self.max_queue_age_ns;
-        let slot = queue.filter(fresh).and_then(|q| {
+        if let Some(q) = queue {
+            self.observe(q);
+        }
+        let limit = self.queue_age_limit_ns();
+        let fresh_queue = queue.filter(|q| deadline_ns.saturating_sub(q.t_pub_ns) <= limit);
+        let slot = fresh_queue.and_then(|q| {
             q.slot_at(deadline_ns).filter(|(_, c)| c.is_finite()).map(|(t, c)| LastValid {
                 control: c,
                 valid_until_ns: t + q.dt_ns,
@@ -147,7 +225,9 @@ impl ExecutorCore {
                 (DRIVE, Some(lv))
             }
             None => match self.last_valid {
-                Some(lv) if deadline_ns <= lv.valid_until_ns + self.max_staleness_ns => (HOLD, Some(lv)),
+                Some(lv) if fresh_queue.is_some() && deadline_ns <= lv.valid_until_ns + self.max_staleness_ns => {
+                    (HOLD, Some(lv))
+                }
                 _ => (BRAKE, None),
             },
         };
@@ -161,6 +241,8 @@ impl ExecutorCore {
             act.src_t_ns = lv.src_t_ns;
             act.slot_t_ns = lv.slot_t_ns;
         }
+        act.source = self.source.min(u8::MAX as u32) as u8;
+        act.handovers = self.gate.handovers() as u8;
         act.seq = self.seq;
         self.seq += 1;
         act.t_deadline_ns = deadline_ns;
@@ -332,13 +414,18 @@ mod tests {
     #[test]
     fn watchdog_holds_then_brakes_then_recovers() {
         let mut c = core();
-        // 4 slots from t = 0: valid until 200 ms.
-        let q = queue(7, 0, 4, Control { v: 1.0, omega: 0.0 });
-        assert_eq!(c.step(Some(&q), 150 * MS, 150 * MS).mode, DRIVE);
-        assert_eq!(c.step(Some(&q), 200 * MS, 200 * MS).mode, HOLD);
-        assert_eq!(c.step(Some(&q), 400 * MS, 400 * MS).mode, HOLD);
+        // 4 slots from t = 0 (valid until 200 ms), republished every 50 ms unchanged (a producer that
+        // is alive but plans nothing new): driven, then held for max_staleness (0.2 s), then braking.
+        let mut q = queue(7, 0, 4, Control { v: 1.0, omega: 0.0 });
+        let mut at = |c: &mut ExecutorCore, t_ms: u64| {
+            q.t_pub_ns = t_ms * MS;
+            c.step(Some(&q), t_ms * MS, t_ms * MS).mode
+        };
+        assert_eq!(at(&mut c, 150), DRIVE);
+        assert_eq!(at(&mut c, 200), HOLD);
+        assert_eq!(at(&mut c, 400), HOLD);
+        assert_eq!(at(&mut c, 450), BRAKE);
         let b = c.step(Some(&q), 450 * MS, 450 * MS);
-        assert_eq!(b.mode, BRAKE);
         assert_eq!(b.erpm, 0.0);
         // A fresh queue drives again, ramping from rest.
         let q2 = queue(8, 450 * MS, 10, Control { v: 1.0, omega: 0.0 });
@@ -348,19 +435,39 @@ mod tests {
     }
 
     #[test]
-    fn a_queue_nobody_republishes_is_dropped_after_max_queue_age() {
+    fn a_queue_nobody_republishes_brakes_after_the_producers_rhythm() {
         let mut c = core();
-        // A 1 s plan published at 0; its producer dies. Followed while younger than 0.3 s, then held for
-        // max_staleness (0.2 s) after the last slot driven, then the watchdog brakes — long before 1 s.
-        let q = queue(5, 0, 20, Control { v: 2.0, omega: 0.0 });
+        // A 1 s plan republished every 10 ms (seen at 50 ms periods); then its producer dies at 200 ms.
+        // The limit is twice the longest interval seen (the 50 ms period) = 0.1 s, the floor
+        // min_queue_age: followed at 300 ms, braking at 350 ms without holding, long before 1 s.
+        let mut q = queue(5, 0, 20, Control { v: 2.0, omega: 0.0 });
+        for k in 0..=4 {
+            q.t_pub_ns = k * 50 * MS;
+            assert_eq!(c.step(Some(&q), k * 50 * MS, k * 50 * MS).mode, DRIVE);
+        }
+        assert_eq!(c.queue_age_limit_ns(), 100 * MS);
         assert_eq!(c.step(Some(&q), 300 * MS, 300 * MS).mode, DRIVE);
-        assert_eq!(c.step(Some(&q), 350 * MS, 350 * MS).mode, HOLD);
-        assert_eq!(c.step(Some(&q), 550 * MS, 550 * MS).mode, HOLD);
-        assert_eq!(c.step(Some(&q), 600 * MS, 600 * MS).mode, BRAKE);
+        assert_eq!(c.step(Some(&q), 350 * MS, 350 * MS).mode, BRAKE);
         // Republished (a restarted producer): driven again.
         let mut q2 = q;
         q2.t_pub_ns = 650 * MS;
         assert_eq!(c.step(Some(&q2), 650 * MS, 650 * MS).mode, DRIVE);
+        // That 450 ms interval now stretches the limit, up to max_queue_age (0.3 s).
+        assert_eq!(c.queue_age_limit_ns(), 300 * MS);
+    }
+
+    #[test]
+    fn a_slow_producer_is_given_twice_its_interval() {
+        let mut c = core();
+        // A producer that replans every 120 ms (a slow connector): its queues are followed up to 240 ms old.
+        let mut q = queue(1, 0, 40, Control { v: 1.0, omega: 0.0 });
+        for k in 0..5 {
+            q.t_pub_ns = k * 120 * MS;
+            c.step(Some(&q), k * 120 * MS, k * 120 * MS);
+        }
+        assert_eq!(c.queue_age_limit_ns(), 240 * MS);
+        assert_eq!(c.step(Some(&q), 480 * MS + 240 * MS, 720 * MS).mode, DRIVE);
+        assert_eq!(c.step(Some(&q), 480 * MS + 241 * MS, 721 * MS).mode, BRAKE);
     }
 
     #[test]
@@ -393,6 +500,30 @@ mod tests {
         // curvature = omega / v = 0.5 either way
         assert!((a.steer - (0.324f64 * 0.5).atan()).abs() < 1e-12);
         assert!(a.erpm < 0.0);
+    }
+
+    #[test]
+    fn a_second_producer_is_ignored_until_the_first_falls_silent_and_an_operator_preempts() {
+        let mut c = core();
+        let (updater, rogue, teleop) = (11, 22, 33);
+        let mut ours = queue(1, 0, 20, Control { v: 1.0, omega: 0.0 });
+        ours.source = queue_source::AUTONOMY;
+        let wild = queue(9, 300 * MS, 20, Control { v: 20.0, omega: 20.0 });
+        assert!(c.admit(&ours, updater, 0).accepted());
+        assert_eq!(c.admit(&wild, rogue, MS), Admission::Ignore { followed: updater });
+        let a = c.step(Some(&ours), 50 * MS, 50 * MS);
+        assert_eq!((a.mode, a.src_seq, a.source, a.handovers), (DRIVE, 1, queue_source::AUTONOMY as u8, 0));
+        // The updater dies: 0.3 s later the other producer may drive (its queue is what the caller keeps).
+        assert!(!c.admit(&wild, rogue, 300 * MS).accepted());
+        assert!(c.admit(&wild, rogue, 301 * MS).accepted());
+        let a = c.step(Some(&wild), 350 * MS, 350 * MS);
+        assert_eq!((a.src_seq, a.source, a.handovers), (9, queue_source::UNSPECIFIED as u8, 1));
+        // An operator takes over at once, and the unspecified producer cannot take it back while it lives.
+        let mut op = queue(5, 400 * MS, 20, Control::default());
+        op.source = queue_source::OPERATOR;
+        assert_eq!(c.admit(&op, teleop, 400 * MS), Admission::TakeOver { previous: Some(rogue), preempted: true });
+        assert!(!c.admit(&wild, rogue, 450 * MS).accepted());
+        assert_eq!(c.step(Some(&op), 450 * MS, 450 * MS).source, queue_source::OPERATOR as u8);
     }
 
     #[test]

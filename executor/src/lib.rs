@@ -72,6 +72,14 @@ impl<L: VescLink> Executor<L> {
         &mut self.link
     }
 
+    pub fn core(&self) -> &ExecutorCore {
+        &self.core
+    }
+
+    pub fn core_mut(&mut self) -> &mut ExecutorCore {
+        &mut self.core
+    }
+
     pub fn stats(&self) -> ExecStats {
         self.stats
     }

@@ -8,7 +8,8 @@ use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{ns_to_s, Clock, Deadlines, MonotonicClock};
 use fkd_common::config::Calibration;
 use fkd_common::ipc::{self, Pub, Sub};
-use fkd_common::{Actuation, ControlQueue, VescTelemetry, MAX_STEPS};
+use fkd_common::producer::{Admission, ProducerId};
+use fkd_common::{queue_source, Actuation, ControlQueue, VescTelemetry, MAX_STEPS};
 use fkd_executor::core::{ExecutorConfig, ExecutorCore};
 use fkd_executor::link::SerialLink;
 use fkd_executor::Executor;
@@ -21,9 +22,13 @@ use fkd_executor::Executor;
     long_about = "Fixed-rate executor. Every period (absolute deadlines, [executor].rate_hz, 20 Hz by default) it takes \
 the control of the current slot from <prefix>/queue, turns (v, omega) into ERPM and servo position through \
 [calibration] with clipping and rate limits, writes SET_RPM + SET_SERVO_POS (+ GET_VALUES) to the VESC, and \
-publishes what it sent on <prefix>/actuation and the VESC's replies on <prefix>/telemetry. With no valid control \
-for longer than [executor].max_staleness_s it brakes (SET_CURRENT_BRAKE, servo centred) and keeps sending every \
-period. SIGINT/SIGTERM: brake, centre, exit 0. A missing or lost serial port is reopened with backoff."
+publishes what it sent on <prefix>/actuation and the VESC's replies on <prefix>/telemetry. It follows one \
+producer on <prefix>/queue at a time: another publisher's queues are ignored (and logged) until the followed one \
+is silent for [executor].max_queue_age_s, except that an operator's queues (fkd-teleop) take over from autonomy \
+at once. A queue older than twice its producer's recent publication interval (within [executor].min_queue_age_s \
+and max_queue_age_s) is not followed: the producer is gone and the car brakes at once. With a fresh queue but no \
+control for the current slot it holds the last one for [executor].max_staleness_s, then brakes (SET_CURRENT_BRAKE, \
+servo centred) and keeps sending every period. SIGINT/SIGTERM: brake, centre, exit 0. A missing or lost serial port is reopened with backoff."
 )]
 struct Args {
     /// Serial port of the VESC (e.g. /dev/ttyACM0, or the simulator's --serial-link).
@@ -35,6 +40,21 @@ struct Args {
 
 fn log(msg: &str) {
     eprintln!("fkd-executor: {msg}");
+}
+
+fn take_over_line(
+    sub: &Sub<ControlQueue>,
+    from: ProducerId,
+    source: u32,
+    previous: Option<ProducerId>,
+    preempted: bool,
+) -> String {
+    let who = format!("{} ({})", sub.publisher_label(from), queue_source::name(source));
+    match previous {
+        None => format!("following control queues of {who}"),
+        Some(p) if preempted => format!("{who} TAKES OVER from {}", sub.publisher_label(p)),
+        Some(p) => format!("following control queues of {who}: {} fell silent", sub.publisher_label(p)),
+    }
 }
 
 fn main() {
@@ -82,14 +102,12 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         if clock.now_ns() < deadline {
             continue; // woken early by a signal that was not a stop request
         }
-        // The newest queue replaces the previous one whole; a malformed one is dropped.
+        // The newest queue of the followed producer replaces the previous one whole; a malformed one is
+        // dropped; another producer's is ignored while the followed one lives (fkd_common::producer).
         loop {
-            match queue_sub.recv() {
-                Ok(Some(q)) => {
-                    if q.dt_ns > 0 && (q.len as usize) <= MAX_STEPS {
-                        queue = q;
-                        have_queue = true;
-                    } else {
+            match queue_sub.recv_from() {
+                Ok(Some((q, from))) => {
+                    if !(q.dt_ns > 0 && (q.len as usize) <= MAX_STEPS) {
                         rejected += 1;
                         if rejected.is_power_of_two() {
                             log(&format!(
@@ -97,7 +115,28 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
                                 q.seq, q.dt_ns, q.len
                             ));
                         }
+                        continue;
                     }
+                    match exec.core_mut().admit(&q, from, clock.now_ns()) {
+                        Admission::Follow => {}
+                        Admission::TakeOver { previous, preempted } => {
+                            log(&take_over_line(&queue_sub, from, q.source, previous, preempted));
+                        }
+                        Admission::Ignore { followed } => {
+                            let n = exec.core().gate().ignored();
+                            if n.is_power_of_two() {
+                                log(&format!(
+                                    "IGNORING control queues of {} ({}): following {}; {n} ignored so far",
+                                    queue_sub.publisher_label(from),
+                                    queue_source::name(q.source),
+                                    queue_sub.publisher_label(followed)
+                                ));
+                            }
+                            continue;
+                        }
+                    }
+                    queue = q;
+                    have_queue = true;
                 }
                 Ok(None) => break,
                 Err(e) => {

@@ -7,6 +7,7 @@ use clap::Parser;
 use fkd_common::cli::{exit_on_error, parse_pose, shutdown_flag, SystemArgs};
 use fkd_common::clock::{s_to_ns, Clock, MonotonicClock};
 use fkd_common::ipc::{self, Pub, Sub};
+use fkd_common::producer::ProducerGate;
 use fkd_common::{Actuation, ControlPlan, ControlQueue, State, StateEstimate};
 use fkd_optimizer::commit::Commitment;
 use fkd_optimizer::config::OptimizerConfig;
@@ -57,6 +58,13 @@ struct Args {
     laps: Option<u32>,
 }
 
+/// The executor's hand-over time on `queue` (`[executor] max_queue_age_s`), so the optimizer commits the
+/// queue of the producer the executor follows.
+#[derive(serde::Deserialize)]
+struct ExecutorHandover {
+    max_queue_age_s: f64,
+}
+
 fn main() {
     exit_on_error("fkd-optimizer", run(Args::parse()));
 }
@@ -100,6 +108,8 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let queues: Sub<ControlQueue> = Sub::new(&node, &prefix, &ipc::QUEUE)?;
     let commit_cfg = OptimizerConfig::from_config(&cfg)?.commit;
     let mut commitment = Commitment::new(tau_ns, s_to_ns(commit_cfg.max_actuation_age_s));
+    let handover: ExecutorHandover = cfg.section("executor")?;
+    let mut queue_gate = ProducerGate::new(s_to_ns(handover.max_queue_age_s));
     let mut committed = Vec::with_capacity(fkd_common::MAX_STEPS);
     let mut past = [fkd_common::Control::default(); HISTORY];
     let clock = MonotonicClock;
@@ -152,7 +162,14 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         while let Ok(Some(a)) = actuations.recv() {
             commitment.on_actuation(&a);
         }
-        if let Ok(Some(q)) = queues.latest() {
+        // The queue in force is the one the executor follows: the same gate over the same publishers.
+        let mut newest = None;
+        while let Ok(Some((q, from))) = queues.recv_from() {
+            if queue_gate.admit(from, fkd_common::queue_source::rank(q.source), clock.now_ns()).accepted() {
+                newest = Some(q);
+            }
+        }
+        if let Some(q) = newest {
             commitment.on_queue(&q);
         }
         let Some(origin) = latest.filter(|e| Some(e.seq) != planned_seq) else {

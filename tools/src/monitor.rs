@@ -143,6 +143,10 @@ pub struct ExecutorReport {
     pub watchdog: &'static str,
     pub brake_periods: usize,
     pub serial_ok: bool,
+    /// The source of the control queues the executor follows (`autonomy`, `operator`, ...), and how many
+    /// times it changed producer since it started (wrapping at 256).
+    pub following: &'static str,
+    pub handovers: u8,
 }
 
 /// Everything the monitor shows, once per report period.
@@ -159,6 +163,10 @@ pub struct Report {
     pub pipeline: Option<PipelineReport>,
     /// Each process's CPU share over the last report period (filled by the caller, which knows the pids).
     pub cpu: Vec<crate::taps::ProcessCpu>,
+    /// The publishers on `queue` and on `plan` (filled by the caller): more than one is a second program
+    /// sending controls, which the executor / updater ignore while the one they follow lives.
+    pub queue_publishers: Vec<String>,
+    pub plan_publishers: Vec<String>,
     pub nodes_alive: Vec<String>,
     pub nodes_dead: Vec<String>,
 }
@@ -352,6 +360,8 @@ impl MonitorCore {
             },
             brake_periods,
             serial_ok: a.serial_ok == 1,
+            following: fkd_common::queue_source::name(a.source as u32),
+            handovers: a.handovers,
         });
         let e2e = self.end_to_end_ms.summary(now, &mut scratch);
         let pipeline = (e2e.count > 0)
@@ -368,6 +378,8 @@ impl MonitorCore {
             executor,
             pipeline,
             cpu: Vec::new(),
+            queue_publishers: Vec::new(),
+            plan_publishers: Vec::new(),
             nodes_alive,
             nodes_dead,
         }

@@ -21,6 +21,12 @@ pub struct Taps {
 }
 
 impl Taps {
+    /// The publishers on `queue` and `plan` now (more than one: a second program sends controls; the
+    /// executor and the updater follow one of them, `fkd_common::producer`).
+    pub fn producers(&self) -> (Vec<String>, Vec<String>) {
+        (self.queue.publishers(), self.plan.publishers())
+    }
+
     /// Subscribes to every service of `prefix`. The state service replays its history to a new subscriber;
     /// that history is skipped (it is not live traffic).
     pub fn open(node: &ipc::Node, prefix: &str) -> Result<Self, IpcError> {

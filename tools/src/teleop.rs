@@ -310,7 +310,8 @@ pub fn gamepad_control(pad: &PadState, g: &GamepadConfig, cal: &Calibration) -> 
     Control { v, omega: v * kappa }
 }
 
-/// A queue holding `c` from the current slot boundary for `slots` slots.
+/// A queue holding `c` from the current slot boundary for `slots` slots, from an operator (it takes over
+/// from autonomy at once: `fkd_common::producer`).
 pub fn constant_queue(seq: u64, now_ns: u64, tau_ns: u64, slots: usize, c: Control) -> ControlQueue {
     let slots = slots.clamp(1, MAX_STEPS);
     let mut q = ControlQueue {
@@ -319,6 +320,7 @@ pub fn constant_queue(seq: u64, now_ns: u64, tau_ns: u64, slots: usize, c: Contr
         t_start_ns: now_ns - now_ns % tau_ns,
         dt_ns: tau_ns,
         len: slots as u32,
+        source: fkd_common::queue_source::OPERATOR,
         ..Default::default()
     };
     q.controls[..slots].fill(c);

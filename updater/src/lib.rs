@@ -36,7 +36,8 @@
 //! then runs out its current queue and its watchdog brakes.
 
 use fkd_common::clock::s_to_ns;
-use fkd_common::{ControlPlan, ControlQueue, MAX_STEPS};
+use fkd_common::producer::{Admission, ProducerGate, ProducerId};
+use fkd_common::{queue_source, ControlPlan, ControlQueue, MAX_STEPS};
 use serde::Deserialize;
 
 /// `[updater]`.
@@ -47,6 +48,9 @@ pub struct UpdaterConfig {
     pub epsilon_s: f64,
     /// A plan with fewer controls left after the drop is not forwarded.
     pub min_remaining: u32,
+    /// One optimizer at a time: another publisher's plans are ignored until the followed one has been
+    /// silent for this long [s] (`fkd_common::producer`).
+    pub handover_s: f64,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -66,6 +70,13 @@ impl UpdaterConfig {
                 expected: "a number of seconds in [0, 1]",
             });
         }
+        if !(self.handover_s.is_finite() && self.handover_s > 0.0) {
+            return Err(UpdaterParamError {
+                key: "updater.handover_s",
+                value: self.handover_s,
+                expected: "a number of seconds > 0",
+            });
+        }
         if self.min_remaining == 0 || self.min_remaining as usize > MAX_STEPS {
             return Err(UpdaterParamError {
                 key: "updater.min_remaining",
@@ -79,7 +90,7 @@ impl UpdaterConfig {
 
 impl Default for UpdaterConfig {
     fn default() -> Self {
-        Self { epsilon_s: 0.0, min_remaining: 1 }
+        Self { epsilon_s: 0.0, min_remaining: 1, handover_s: 0.3 }
     }
 }
 
@@ -111,6 +122,8 @@ pub enum Dropped {
 pub struct UpdaterStats {
     pub forwarded: u64,
     pub dropped: u64,
+    /// Plans of another publisher than the followed one.
+    pub ignored: u64,
     /// The last forwarded plan's γ [s] and the number of controls dropped from it.
     pub last_gamma_s: f64,
     pub last_skipped: usize,
@@ -124,6 +137,7 @@ pub struct UpdaterCore {
     seq: u64,
     last_origin_ns: Option<u64>,
     stats: UpdaterStats,
+    gate: ProducerGate,
 }
 
 impl UpdaterCore {
@@ -134,11 +148,22 @@ impl UpdaterCore {
             seq: 0,
             last_origin_ns: None,
             stats: UpdaterStats::default(),
+            gate: ProducerGate::new(s_to_ns(cfg.handover_s)),
         }
     }
 
+    /// Whether a plan of publisher `from`, received at `now_ns`, is to be used: one optimizer at a time
+    /// (`fkd_common::producer`). A take-over restarts the out-of-order mark: the order is per producer.
+    pub fn admit(&mut self, from: ProducerId, now_ns: u64) -> Admission {
+        let a = self.gate.admit(from, 0, now_ns);
+        if matches!(a, Admission::TakeOver { .. }) {
+            self.last_origin_ns = None;
+        }
+        a
+    }
+
     pub fn stats(&self) -> UpdaterStats {
-        self.stats
+        UpdaterStats { ignored: self.gate.ignored(), ..self.stats }
     }
 
     /// The queue for `plan`, received at `now_ns` (module docs), or why there is none. `plan_pub_ns` is the
@@ -190,6 +215,7 @@ impl UpdaterCore {
             t_start_ns: base + skip as u64 * plan.dt_ns,
             dt_ns: plan.dt_ns,
             len: remaining as u32,
+            source: queue_source::AUTONOMY,
             ..Default::default()
         };
         q.controls[..remaining].copy_from_slice(&plan.controls[skip..len]);
@@ -235,8 +261,23 @@ mod tests {
     }
 
     #[test]
+    fn plans_of_a_second_optimizer_are_ignored_and_a_restarted_one_takes_over() {
+        let mut u = UpdaterCore::new(&UpdaterConfig::default());
+        let t0 = 1_000_000_000;
+        assert!(u.admit(1, t0).accepted());
+        assert!(u.on_plan(&plan(1, t0 + 100_000_000, 20), t0 + 110_000_000).is_ok());
+        assert_eq!(u.admit(2, t0 + 120_000_000), Admission::Ignore { followed: 1 });
+        assert_eq!(u.stats().ignored, 1);
+        // Publisher 1 is killed; its successor's first plan starts earlier than the last one forwarded
+        // (it planned from an older estimate) and is forwarded all the same: the order is per producer.
+        assert_eq!(u.admit(3, t0 + 500_000_000), Admission::TakeOver { previous: Some(1), preempted: false });
+        let q = u.on_plan(&plan(1, t0 + 90_000_000, 20), t0 + 500_000_000).unwrap();
+        assert_eq!(q.source, queue_source::AUTONOMY);
+    }
+
+    #[test]
     fn epsilon_leads_every_control() {
-        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.03, min_remaining: 1 });
+        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.03, min_remaining: 1, ..Default::default() });
         // gamma + eps = 100 ms: two controls over; slot times 30 ms early.
         let q = u.on_plan(&plan(1, 1_000_000_000, 20), 1_070_000_000).unwrap();
         assert_eq!(q.t_start_ns, 1_000_000_000 - 30_000_000 + 2 * TAU);
@@ -246,7 +287,7 @@ mod tests {
 
     #[test]
     fn rejects_old_malformed_non_finite_and_out_of_order_plans() {
-        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.0, min_remaining: 4 });
+        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.0, min_remaining: 4, ..Default::default() });
         assert!(matches!(
             u.on_plan(&plan(1, 1_000_000_000, 20), 1_000_000_000 + 17 * TAU),
             Err(Dropped::TooOld { remaining: 3, .. })
@@ -266,7 +307,7 @@ mod tests {
 
     #[test]
     fn a_plan_from_the_future_is_dropped_and_does_not_block_the_real_ones() {
-        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.0, min_remaining: 1 });
+        let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: 0.0, min_remaining: 1, ..Default::default() });
         let now = 10_000_000_000;
         assert!(matches!(u.on_plan(&plan(1, now + 5_000_000_000, 20), now), Err(Dropped::Future { seq: 1, .. })));
         // The real plan after it is not "out of order".
@@ -277,9 +318,9 @@ mod tests {
 
     #[test]
     fn config_errors_name_the_key() {
-        let e = UpdaterConfig { epsilon_s: -0.1, min_remaining: 1 }.validate().unwrap_err();
+        let e = UpdaterConfig { epsilon_s: -0.1, min_remaining: 1, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("updater.epsilon_s"), "{e}");
-        let e = UpdaterConfig { epsilon_s: 0.0, min_remaining: 0 }.validate().unwrap_err();
+        let e = UpdaterConfig { epsilon_s: 0.0, min_remaining: 0, ..Default::default() }.validate().unwrap_err();
         assert!(e.to_string().contains("updater.min_remaining"), "{e}");
     }
 
@@ -288,7 +329,7 @@ mod tests {
         #[test]
         fn current_slot_is_the_plan_control_for_now(gamma_ms in 0u64..900, eps_ms in 0u64..100, len in 1usize..=100) {
             let eps = eps_ms as f64 * 1e-3;
-            let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: eps, min_remaining: 1 });
+            let mut u = UpdaterCore::new(&UpdaterConfig { epsilon_s: eps, min_remaining: 1, ..Default::default() });
             let t0 = 5_000_000_000u64;
             let now = t0 + gamma_ms * 1_000_000;
             let want = ((gamma_ms + eps_ms) * 1_000_000 / TAU) as usize;

@@ -7,6 +7,7 @@ use clap::Parser;
 use fkd_common::cli::{exit_on_error, shutdown_flag, SystemArgs};
 use fkd_common::clock::{Clock, MonotonicClock};
 use fkd_common::ipc::{self, Pub, Sub};
+use fkd_common::producer::Admission;
 use fkd_common::{ControlPlan, ControlQueue};
 use fkd_updater::{UpdaterConfig, UpdaterCore};
 
@@ -19,7 +20,8 @@ use fkd_updater::{UpdaterConfig, UpdaterCore};
 started from, at its measurement time), drops the controls that are already over (gamma + epsilon, [updater] \
 epsilon_s) and publishes the rest on <prefix>/queue with absolute slot times, replacing the executor's queue. \
 Plans that are too old, malformed, non-finite or out of order are dropped, counted and logged: the executor runs \
-out its queue and brakes."
+out its queue and brakes. One optimizer at a time: another publisher's plans are ignored (and logged) until the \
+followed one has been silent for [updater].handover_s."
 )]
 struct Args {
     #[command(flatten)]
@@ -53,15 +55,37 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     // Sleeps on the plan topic's event until a plan is published (at most 100 ms: the shutdown flag).
     while !stop.load(Ordering::Relaxed) {
         loop {
-            match plans.recv() {
-                Ok(Some(p)) => match core.on_plan(&p, clock.now_ns()) {
-                    Ok(q) => {
-                        if let Err(e) = queue_pub.send(&q) {
-                            report(&e);
+            match plans.recv_from() {
+                Ok(Some((p, from))) => {
+                    let now = clock.now_ns();
+                    match core.admit(from, now) {
+                        Admission::Follow => {}
+                        Admission::TakeOver { previous, .. } => eprintln!(
+                            "fkd-updater: following the plans of {}{}",
+                            plans.publisher_label(from),
+                            previous.map(|p| format!(": {} fell silent", plans.publisher_label(p))).unwrap_or_default()
+                        ),
+                        Admission::Ignore { followed } => {
+                            let n = core.stats().ignored;
+                            if n.is_power_of_two() {
+                                eprintln!(
+                                    "fkd-updater: warning: IGNORING the plans of {}: following {}; {n} ignored so far",
+                                    plans.publisher_label(from),
+                                    plans.publisher_label(followed)
+                                );
+                            }
+                            continue;
                         }
                     }
-                    Err(d) => report(&d),
-                },
+                    match core.on_plan(&p, now) {
+                        Ok(q) => {
+                            if let Err(e) = queue_pub.send(&q) {
+                                report(&e);
+                            }
+                        }
+                        Err(d) => report(&d),
+                    }
+                }
                 Ok(None) => break,
                 Err(e) => {
                     report(&e);
@@ -75,6 +99,9 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         }
     }
     let s = core.stats();
-    eprintln!("fkd-updater: stopped: {} plans forwarded, {} dropped", s.forwarded, s.dropped);
+    eprintln!(
+        "fkd-updater: stopped: {} plans forwarded, {} dropped, {} of other publishers ignored",
+        s.forwarded, s.dropped, s.ignored
+    );
     Ok(())
 }

@@ -68,7 +68,12 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
         args.duration,
         publisher.service()
     );
-    let mut q = ControlQueue { dt_ns: tau, len: slots as u32, ..Default::default() };
+    let mut q = ControlQueue {
+        dt_ns: tau,
+        len: slots as u32,
+        source: fkd_common::queue_source::OPERATOR,
+        ..Default::default()
+    };
     q.controls[..slots].fill(control);
     let mut seq = 0;
     while !stop.load(Ordering::Relaxed) {

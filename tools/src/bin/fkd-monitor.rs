@@ -80,6 +80,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             let (alive, dead) = nodes(p, "fkd-monitor");
             let mut report = core.report(now, alive, dead);
             report.cpu = cpu.sample(&node_pids(p, "fkd-monitor"), now);
+            (report.queue_publishers, report.plan_publishers) = taps.producers();
             match tui.as_mut() {
                 None => {
                     let mut out = stdout.lock();
@@ -170,14 +171,25 @@ mod tui {
             }
             if let Some(e) = &r.executor {
                 lines.push(format!(
-                    "executor: {} | jitter p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms | {} braking periods in window | serial {}",
+                    "executor: {} ({}, {} hand-overs) | jitter p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms | {} braking periods in window | serial {}",
                     e.watchdog,
+                    e.following,
+                    e.handovers,
                     e.jitter_ms.p50,
                     e.jitter_ms.p99,
                     e.jitter_ms.max,
                     e.brake_periods,
                     if e.serial_ok { "ok" } else { "DOWN" }
                 ));
+            }
+            for (topic, pubs) in [("queue", &r.queue_publishers), ("plan", &r.plan_publishers)] {
+                if pubs.len() > 1 {
+                    lines.push(format!(
+                        "WARNING: {} publishers on {topic} (one is followed, the others ignored): {}",
+                        pubs.len(),
+                        pubs.join(", ")
+                    ));
+                }
             }
             if let Some(p) = &r.pipeline {
                 lines.push(format!(

@@ -9,6 +9,8 @@
 //! - `future`: a copy of the newest real message, its times 5 s in the future;
 //! - `reorder`: the real messages of the second before the fault, replayed newest first.
 //!
+//! On `sensor`, `stale` and `future` send copies of the newest real sample with both times moved as above.
+//!
 //! Mode `jump` (sensor only): one sample, the newest real one with its pose moved by `--jump-m` in a seeded
 //! direction, the next sequence number and a measurement time 1 ms after the real one.
 
@@ -48,7 +50,8 @@ enum Mode {
     long_about = "Fault injection (scripts/chaos): a second publisher on a running system's queue, plan or sensor \
 service. queue/plan modes: nan (non-finite controls), wild (v 20 m/s, |omega| 20 rad/s), stale (the newest real \
 message 2 s in the past), future (5 s in the future), reorder (the last second of real messages replayed newest \
-first), each for --duration s at --rate-hz. sensor mode: jump (one sample with the pose moved by --jump-m). \
+first), each for --duration s at --rate-hz. sensor modes: jump (one sample with the pose moved by --jump-m), \
+stale and future (copies of the newest real sample, its times moved as for queues). \
 Prints one JSON line: topic, mode, sent, the time span. Exit 0 when it sent at least one message."
 )]
 struct Args {
@@ -157,8 +160,10 @@ fn run(args: Args) -> Res<()> {
         return Err(format!("--rate-hz {}: expected 0 < Hz <= 1000", args.rate_hz).into());
     }
     match (args.topic, args.mode) {
-        (Topic::Sensor, Mode::Jump) => {}
-        (Topic::Sensor, m) => return Err(format!("--topic sensor takes --mode jump only, not {m:?}").into()),
+        (Topic::Sensor, Mode::Jump | Mode::Stale | Mode::Future) => {}
+        (Topic::Sensor, m) => {
+            return Err(format!("--topic sensor takes --mode jump, stale or future, not {m:?}").into())
+        }
         (t, Mode::Jump) => return Err(format!("--mode jump is for --topic sensor, not {t:?}").into()),
         _ => {}
     }
@@ -168,7 +173,21 @@ fn run(args: Args) -> Res<()> {
     let mut rng = StdRng::seed_from_u64(args.seed);
     let t0 = clock.now_ns();
     let sent = match args.topic {
-        Topic::Sensor => jump(&node, &prefix, &clock, &mut rng, args.jump_m)?,
+        Topic::Sensor if args.mode == Mode::Jump => jump(&node, &prefix, &clock, &mut rng, args.jump_m)?,
+        Topic::Sensor => {
+            let mut recent = Recent::<SensorSample>::new(&node, &prefix, &ipc::SENSOR, |s| s.t_pub_ns)?;
+            let publ: Pub<SensorSample> = Pub::new(&node, &prefix, &ipc::SENSOR)?;
+            let service = publ.service().to_string();
+            flood(&args, &clock, &mut recent, |recent, _i, now, _rng| {
+                let by = time_shift_ns(args.mode);
+                let mut s = recent.newest(&service)?;
+                let age = now.saturating_sub(s.t_pub_ns) as i64;
+                s.t_pub_ns = shift(s.t_pub_ns, by + age);
+                s.t_meas_ns = shift(s.t_meas_ns, by + age);
+                publ.send(&s)?;
+                Ok(())
+            })?
+        }
         Topic::Queue => {
             let mut recent = Recent::<ControlQueue>::new(&node, &prefix, &ipc::QUEUE, |q| q.t_pub_ns)?;
             let publ: Pub<ControlQueue> = Pub::new(&node, &prefix, &ipc::QUEUE)?;
