@@ -128,7 +128,12 @@ def main():
     args = ap.parse_args()
     work = tempfile.mkdtemp(prefix="fkd_indep_")
     link, truth = os.path.join(work, "vesc"), os.path.join(work, "truth.csv")
-    sim = subprocess.Popen([args.sim, "--serial-link", link, "--truth-csv", truth,
+    # A stock VESC: the firmware's factory command timeout (1 s, then the motor released), not the 0.25 s and
+    # 20 A brake config/default.toml gives the simulated car (what the README says to set on a real one).
+    stock = os.path.join(work, "stock_vesc.toml")
+    with open(stock, "w") as f:
+        f.write("[sim]\ncommand_timeout_s = 1.0\ntimeout_brake_current_a = 0.0\n")
+    sim = subprocess.Popen([args.sim, "--serial-link", link, "--truth-csv", truth, "--config", stock,
                             "--ipc-prefix", f"indep_{os.getpid()}"], stderr=subprocess.PIPE)
     passed, failed = 0, 0
     try:

@@ -26,7 +26,9 @@ executor at --serial-link as if it were /dev/ttyACM0), publishes pose + body-twi
 configured latency, with noise), and publishes ground truth on <prefix>/truth (evaluation only). \
 Vehicle parameters come from [sim] of config/default.toml, overridden by --config files. \
 Fault injection (scripts/chaos): SIGUSR1 pauses the sensor stream (the samples measured meanwhile are lost, as in \
-a tracking-camera dropout; the plant, the VESC and the ground truth go on), SIGUSR2 resumes it."
+a tracking-camera dropout; the plant, the VESC and the ground truth go on), SIGUSR2 resumes it; SIGHUP unplugs \
+the serial link (the pty is closed and its symlink removed, as when the USB cable comes out: the VESC sees no \
+command and runs into its timeout) and the next SIGHUP plugs it back in (a new pty behind the same symlink)."
 )]
 struct Args {
     /// Create a symlink at PATH to the pseudo-terminal (e.g. /tmp/fkd-vesc), replacing a stale link.
@@ -65,10 +67,12 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let resume_req = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGUSR1, Arc::clone(&pause_req))?;
     signal_hook::flag::register(signal_hook::consts::SIGUSR2, Arc::clone(&resume_req))?;
+    let unplug_req = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&unplug_req))?;
     let mut sensor_paused = false;
     let mut withheld = 0u64;
 
-    let mut pty = PtyLink::open(args.serial_link.as_deref())?;
+    let mut pty = Some(PtyLink::open(args.serial_link.as_deref())?);
     let node = ipc::node("fkd-sim", &prefix)?;
     let sensor_pub: Pub<SensorSample> = Pub::new(&node, &prefix, &ipc::SENSOR)?;
     let truth_pub: Pub<GroundTruth> = Pub::new(&node, &prefix, &ipc::TRUTH)?;
@@ -95,7 +99,7 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut world = SimWorld::new(&params, start);
     eprintln!(
         "fkd-sim: VESC on {}{}; services {}/sensor, {}/truth; physics {} Hz, sensor {} Hz, latency {} ms",
-        pty.slave_path(),
+        pty.as_ref().map(|p| p.slave_path()).unwrap_or_default(),
         args.serial_link.as_ref().map(|l| format!(" (linked at {})", l.display())).unwrap_or_default(),
         prefix,
         prefix,
@@ -125,8 +129,21 @@ fn run(args: Args) -> Result<(), Box<dyn std::error::Error>> {
             world.skip_to(now);
         }
 
+        if unplug_req.swap(false, Ordering::Relaxed) {
+            if pty.take().is_some() {
+                eprintln!("fkd-sim: SIGHUP: serial link unplugged (SIGHUP plugs it back in)");
+            } else {
+                match PtyLink::open(args.serial_link.as_deref()) {
+                    Ok(p) => {
+                        eprintln!("fkd-sim: SIGHUP: serial link plugged back in: {}", p.slave_path());
+                        pty = Some(p);
+                    }
+                    Err(e) => eprintln!("fkd-sim: SIGHUP: cannot plug the serial link back in: {e}"),
+                }
+            }
+        }
         // Serial: everything the client wrote since the last tick.
-        loop {
+        while let Some(pty) = pty.as_mut() {
             match pty.read(&mut rx) {
                 Ok(0) => break,
                 Ok(n) => {

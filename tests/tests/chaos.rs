@@ -1,30 +1,15 @@
-//! A short fault campaign (`scripts/chaos`, issue 12): 10 seeded faults of the kinds the system survives today
-//! (kill -9 and SIGSTOP of the estimator, optimizer and updater, the sensor stream paused, a pose jump, the
-//! supervisor killed and started again) against the supervised live system on the simulated car, following the
-//! figure 8 at 2.5 m/s, judged from the simulator's ground truth. Asserts on its `--json` line and its
-//! `chaos.json`: every fault injected and recovered from, no runaway (but for the known catch-up overspeed), braking within the executor's watchdog path, no orphaned process,
-//! no iceoryx2 file left, no record lost that the sequence numbers do not explain.
-//!
-//! Left out, because the campaign finds them unsafe today (docs/reliability.md): the executor killed or frozen
-//! (the VESC holds the last command for its 1 s firmware timeout) and a rogue publisher on `queue`/`plan`.
+//! A short fault campaign (`scripts/chaos`, issue 12): 10 seeded faults of every kind (`--kinds all`: kill -9
+//! and SIGSTOP of each of the four processes, the sensor stream paused, stale, future-dated or jumping, the
+//! serial link unplugged, a rogue publisher on `queue` or `plan`, the supervisor killed and started again)
+//! against the supervised live system on the simulated car, following the figure 8 at 2.5 m/s, judged from
+//! the simulator's ground truth. Asserts on its `--json` line and its `chaos.json`: every fault injected and
+//! recovered from, no runaway, braking within the executor's watchdog path, no orphaned process, no
+//! iceoryx2 file left, no record lost that the sequence numbers do not explain.
 
 use std::process::Command;
 use std::time::Instant;
 
 use fkd_e2e::{bin, repo, temp_path};
-
-/// The kinds the system survives today.
-const KINDS: [&str; 9] = [
-    "kill-estimator",
-    "kill-optimizer",
-    "kill-updater",
-    "stop-estimator",
-    "stop-optimizer",
-    "stop-updater",
-    "sensor-pause",
-    "sensor-jump",
-    "kill-supervisor",
-];
 
 #[test]
 fn a_short_chaos_campaign_has_no_runaway_and_leaves_nothing_behind() {
@@ -37,8 +22,7 @@ fn a_short_chaos_campaign_has_no_runaway_and_leaves_nothing_behind() {
     let out = Command::new("python3")
         .arg(repo().join("scripts/chaos"))
         .args(["--faults", "10", "--seed", "3", "--json", "--recover-timeout", "20"])
-        .arg("--kinds")
-        .arg(KINDS.join(","))
+        .args(["--kinds", "all"])
         .arg("--out")
         .arg(&out_dir)
         .arg("--bin-dir")
@@ -59,35 +43,28 @@ fn a_short_chaos_campaign_has_no_runaway_and_leaves_nothing_behind() {
     assert_eq!(j["orphans"], 0, "{j}");
     assert_eq!(j["shm_left"], 0, "{j}");
     assert_eq!(j["lost_records"], 0, "{j}");
-    // Braking within the watchdog's path (max_queue_age_s 0.3 + max_staleness_s 0.2 + two periods), a truth
-    // sample and some scheduling slack on a loaded machine (measured 0.48-0.57 s); following again within a stop's longest freeze (3 s) plus a restart and the speed-up.
-    if let Some(b) = j["max_brake_s"].as_f64() {
-        assert!(b <= 0.65, "braked {b:.3} s after a fault: {j}");
+    // Braking within the watchdog's path (a queue older than twice its producer's interval, at least 0.1 s,
+    // then the next period), the truth's 50 ms onset window and some scheduling slack on a loaded machine
+    // (measured at most 0.20 s in 100 faults); the VESC's timeout (0.25 s) catches the executor and serial faults.
+    if let Some(b) = j["max_brake_s_non_executor"].as_f64() {
+        assert!(b <= 0.45, "braked {b:.3} s after a fault: {j}");
     }
+    // Following again within a stop's longest freeze (3 s) plus a restart and the speed-up.
     let r = j["max_resume_s"].as_f64().expect("max_resume_s");
     assert!(r <= 8.0, "followed again only {r:.2} s after a fault: {j}");
-    // No runaway, except the known one (docs/reliability.md, finding 3): restarting from rest, the optimizer's
-    // eq. 7 reference makes the car catch up at up to 129 % of the requested speed (measured), which the
-    // campaign's 120 % rule calls a runaway. Every other reason fails the test, and so does a faster catch-up.
+    // And counted from when the process, stream or link was back (the issue asks 1.5 s of the 100-fault
+    // campaign, measured 1.04-1.21 s there): twice that for a loaded test machine.
+    let b = j["max_resume_after_back_s"].as_f64().expect("max_resume_after_back_s");
+    assert!(b <= 3.0, "followed again only {b:.2} s after the fault's cause was back: {j}");
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out_dir.join("chaos.json")).expect("chaos.json")).unwrap();
     let faults = report["faults"].as_array().expect("faults");
     assert_eq!(faults.len(), 10);
     for f in faults {
-        let why: Vec<&str> =
-            f["runaway_why"].as_array().expect("runaway_why").iter().filter_map(|w| w.as_str()).collect();
-        let other: Vec<&&str> = why.iter().filter(|w| !w.starts_with("speed ")).collect();
-        assert!(other.is_empty(), "fault {} ({}): runaway: {why:?}\n{f}", f["n"], f["kind"]);
-        let v = f["max_speed"].as_f64().expect("max_speed");
-        assert!(v <= 1.4 * 2.5, "fault {} ({}): {v:.2} m/s for a 2.5 m/s task\n{f}", f["n"], f["kind"]);
+        assert_eq!(f["runaway"], false, "fault {} ({}): runaway: {}\n{f}", f["n"], f["kind"], f["runaway_why"]);
     }
     assert!(std::fs::read_to_string(out_dir.join("summary.md")).expect("summary.md").contains("| kind |"));
-    // Exit 1 means a runaway (checked above) or something left behind (asserted above); anything else fails.
-    let runaways = j["runaways"].as_u64().unwrap_or(0);
-    assert!(
-        out.status.code() == Some(0) || (out.status.code() == Some(1) && runaways > 0),
-        "scripts/chaos exited {:?}",
-        out.status
-    );
+    assert_eq!(j["runaways"], 0, "{j}");
+    assert_eq!(out.status.code(), Some(0), "scripts/chaos exited {:?}", out.status);
     let _ = std::fs::remove_dir_all(out_dir);
 }
