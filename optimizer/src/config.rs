@@ -102,6 +102,10 @@ pub struct FollowConfig {
     pub w_lag: f64,
     /// Contouring: weight on the predicted speed above the requested one [s/m] (replaces w_speed's row).
     pub w_overspeed: f64,
+    /// The reference starts at the car's forward speed and speeds up to the requested one at this rate
+    /// [m/s²], so a car that was stopped (a fault, the start) is not asked to be where it cannot be: a
+    /// reference that starts at the requested speed made the plans overshoot it to catch up (up to 129 %).
+    pub reference_accel_mps2: f64,
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
 }
@@ -294,6 +298,7 @@ impl OptimizerConfig {
         for (key, v) in [
             ("optimizer.follow.w_reg", f.w_reg),
             ("optimizer.follow.localizer_ahead_m", f.localizer_ahead_m),
+            ("optimizer.follow.reference_accel_mps2", f.reference_accel_mps2),
             ("optimizer.connect.w_position", c.w_position),
             ("optimizer.connect.w_reg", c.w_reg),
             ("optimizer.connect.max_accel_mps2", c.max_accel_mps2),

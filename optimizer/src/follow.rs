@@ -72,15 +72,42 @@ pub struct RefPoint {
     pub kappa: f64,
 }
 
+/// How the reference's speed starts: from the car's forward speed `v_car`, speeding up at `accel` [m/s²]
+/// towards the requested speed (never above it; a faster car gets the requested speed at once).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpeedRamp {
+    pub v_car: f64,
+    pub accel: f64,
+}
+
+impl SpeedRamp {
+    /// No ramp: the requested speed from the first step (the paper's reference).
+    pub const NONE: SpeedRamp = SpeedRamp { v_car: f64::INFINITY, accel: 0.0 };
+
+    /// The speed allowed in step `i` (0-based) of `tau` seconds.
+    fn cap(&self, i: usize, tau: f64) -> f64 {
+        self.v_car.max(0.0) + self.accel * tau * (i + 1) as f64
+    }
+}
+
 /// The reference x*₁…x*ₙ from progress `progress` (the car's, heading `theta_car`) at `speed` (or the
-/// path's speed column), one point per τ. On an open path the reference stops at the end (speed 0).
-pub fn build_reference(path: &Path, progress: f64, theta_car: f64, speed: f64, tau: f64, out: &mut [RefPoint]) {
+/// path's speed column), one point per τ, its speed ramped up from the car's by `ramp`. On an open path the
+/// reference stops at the end (speed 0).
+pub fn build_reference(
+    path: &Path,
+    progress: f64,
+    theta_car: f64,
+    speed: f64,
+    ramp: SpeedRamp,
+    tau: f64,
+    out: &mut [RefPoint],
+) {
     let end = path.s[path.len() - 1];
     let mut s = progress;
     let (_, _, mut h_prev, _) = path.at(s);
     let mut theta = theta_car + wrap_angle(h_prev - theta_car);
-    for r in out.iter_mut() {
-        let mut v = path_speed_at(path, s).unwrap_or(speed);
+    for (i, r) in out.iter_mut().enumerate() {
+        let mut v = path_speed_at(path, s).unwrap_or(speed).min(ramp.cap(i, tau));
         if !path.closed && s >= end {
             v = 0.0;
         }
@@ -354,7 +381,16 @@ impl Planner for PathFollower {
         let free = self.free_steps(k);
         (self.committed_steps, self.free_steps) = (k, free);
         let total = k + free;
-        build_reference(&self.path, loc.progress, xi.theta, self.speed_mps, self.tau_s, &mut self.reference[..total]);
+        let ramp = SpeedRamp { v_car: xi.vx, accel: self.cfg.reference_accel_mps2 };
+        build_reference(
+            &self.path,
+            loc.progress,
+            xi.theta,
+            self.speed_mps,
+            ramp,
+            self.tau_s,
+            &mut self.reference[..total],
+        );
         let t_free_ns = t_origin_ns + (k as f64 * self.tau_s * 1e9).round() as u64;
         let warm = self.warm_start(t_free_ns);
         if !warm {
@@ -575,14 +611,29 @@ mod tests {
         let text = "# closed\nx,y,v\n0,0,1\n4,0,3\n4,4,3\n0,4,1\n";
         let path = Path::parse(text, "sq", 0.05).unwrap();
         let mut r = [RefPoint::default(); 3];
-        build_reference(&path, 2.0, 0.0, 9.0, 0.05, &mut r);
+        build_reference(&path, 2.0, 0.0, 9.0, SpeedRamp::NONE, 0.05, &mut r);
         assert!((r[0].v - 2.0).abs() < 1e-6, "{:?}", r[0]);
         assert!((r[0].progress - (2.0 + 2.0 * 0.05)).abs() < 1e-6);
         // An open path: the reference stops at the end.
         let path = Path::parse("x,y\n0,0\n1,0\n2,0\n", "line", 0.05).unwrap();
         let mut r = [RefPoint::default(); 20];
-        build_reference(&path, 1.9, 0.0, 1.0, 0.05, &mut r);
+        build_reference(&path, 1.9, 0.0, 1.0, SpeedRamp::NONE, 0.05, &mut r);
         assert!((r[19].x - 2.0).abs() < 1e-9 && r[19].v == 0.0);
+    }
+
+    #[test]
+    fn the_reference_speeds_up_from_the_cars_speed_and_never_beyond_the_requested_one() {
+        let path = Path::parse("x,y\n0,0\n50,0\n100,0\n", "line", 0.05).unwrap();
+        let mut r = [RefPoint::default(); 20];
+        // From rest at 4 m/s²: 0.2, 0.4, ..., 2.4 m/s, then the requested 2.5 m/s from the 13th step on.
+        build_reference(&path, 0.0, 0.0, 2.5, SpeedRamp { v_car: 0.0, accel: 4.0 }, 0.05, &mut r);
+        assert!((r[0].v - 0.2).abs() < 1e-12 && (r[4].v - 1.0).abs() < 1e-12, "{:?}", &r[..5]);
+        assert!(r[12..].iter().all(|p| p.v == 2.5) && r[11].v < 2.5, "{:?}", &r[11..]);
+        let expect: f64 = (0..20).map(|i| (0.2 * (i + 1) as f64).min(2.5) * 0.05).sum();
+        assert!((r[19].progress - expect).abs() < 1e-9);
+        // A car already faster than requested gets the requested speed at once.
+        build_reference(&path, 0.0, 0.0, 2.5, SpeedRamp { v_car: 3.0, accel: 4.0 }, 0.05, &mut r);
+        assert!(r.iter().all(|p| p.v == 2.5));
     }
 
     #[test]

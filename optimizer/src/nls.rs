@@ -758,16 +758,10 @@ pub fn resample_params(params: &mut [f64], d: f64) {
     };
     // A positive shift reads at or after the step it writes (ascending is safe in place), a negative one
     // at or before it (descending).
-    if d > 0.0 {
-        for i in 0..n {
-            let (p, q) = (at(params, i, 0), at(params, i, 1));
-            (params[2 * i], params[2 * i + 1]) = (p, q);
-        }
-    } else {
-        for i in (0..n).rev() {
-            let (p, q) = (at(params, i, 0), at(params, i, 1));
-            (params[2 * i], params[2 * i + 1]) = (p, q);
-        }
+    for k in 0..n {
+        let i = if d > 0.0 { k } else { n - 1 - k };
+        let (p, q) = (at(params, i, 0), at(params, i, 1));
+        (params[2 * i], params[2 * i + 1]) = (p, q);
     }
 }
 

@@ -91,8 +91,10 @@ fn fkd_model_follows_the_figure8() {
 
 /// Contouring (issue 10): asked for 6 m/s on a 1.5 m circle (the default car holds about sqrt(mu g r) = 3.6
 /// m/s there), the oracle with the contouring objective slows down by itself and stays on the circle; with
-/// eq. 7 the same oracle chases the reference and runs wide. Rollouts at 500 Hz ([optimizer.oracle]
-/// physics_hz) to keep the test short.
+/// eq. 7 as the paper has it (its reference at the requested speed from the first step) the same oracle chases
+/// the reference and runs wide. Rollouts at 500 Hz ([optimizer.oracle] physics_hz) to keep the test short.
+/// (eq. 7 with the default reference ramp, `reference_accel_mps2` 4, measured 0.299 m max / 0.264 m mean here,
+/// against 0.638 / 0.426 m without it: the ramp halves eq. 7's deviation at the limit; contouring 0.229 m.)
 #[test]
 fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
     let r = 1.5;
@@ -103,10 +105,11 @@ fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
         })
         .collect();
     let path = fkd_common::geometry::Path::from_points(&pts, true, 0.05);
-    let drive = |objective: &str| {
+    let drive = |objective: &str, ramp: &str| {
         let mut car = car_at(0.0, 0.0, 0.0);
         let mut cfg = fkd_common::config::ConfigFile::builtin();
-        let text = format!("[optimizer.oracle]\nphysics_hz = 500.0\n[optimizer.follow]\nobjective = \"{objective}\"\n");
+        let text =
+            format!("[optimizer.oracle]\nphysics_hz = 500.0\n[optimizer.follow]\nobjective = \"{objective}\"\n{ramp}");
         cfg.apply_str(&text, "test").unwrap();
         let ocfg = OptimizerConfig::from_config(&cfg).unwrap();
         let oracle = SimOracle::from_config(&cfg, TAU).unwrap();
@@ -118,8 +121,8 @@ fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
         eprintln!("{objective} oracle, 6 m/s asked on r = {r} m, after 2 s: max deviation {max:.3} m, mean {mean:.3} m, speed {v:.2} m/s");
         (max, mean, v)
     };
-    let (max, mean, v) = drive("contouring");
-    let (eq7_max, _, _) = drive("eq7");
+    let (max, mean, v) = drive("contouring", "");
+    let (eq7_max, _, _) = drive("eq7", "reference_accel_mps2 = 1000.0\n");
     assert!(max < 0.25 && mean < 0.1, "max deviation {max}, mean {mean}");
     assert!(v < 4.0 && v > 2.5, "mean speed after 2 s {v} m/s: slowed to what the tires hold, not to a crawl");
     assert!(max < 0.5 * eq7_max, "contouring {max} m against eq. 7 {eq7_max} m");
