@@ -29,7 +29,7 @@ use fkd_common::{Control, State};
 use fkd_learn::model::ForwardModel;
 use fkd_learn::onnx_model::OnnxFkd;
 use fkd_optimizer::replay::{
-    bicycle, connect_times, follow_times, record, record_u_turn, rollout41_times, Replay, SPEED,
+    bicycle, connect_times, follow_times, full_connect_search, record, record_u_turn, rollout41_times, Replay, SPEED,
 };
 use fkd_optimizer::{OptimizerConfig, SolverMethod, HISTORY};
 
@@ -146,6 +146,7 @@ fn main() {
     if fkd_path.is_some() {
         connect_report("FKD (ort, 1 thread)", Box::new(load()), &cfg, &u, 10);
         connect_report("FKD, argmin", Box::new(load()), &argmin, &u, 10);
+        connect_report("FKD, full search", Box::new(load()), &full_connect_search(&cfg), &u, 10);
     }
 
     let mut c = Criterion::default().configure_from_args();

@@ -119,6 +119,10 @@ pub struct ConnectConfig {
     pub n_min: usize,
     pub n_max: usize,
     pub n_search_step: usize,
+    /// How many of a warm replan's three alternatives to the shifted plan (`n₀ − n_search_step` and
+    /// `n₀ + n_search_step` warm, `n₀` from a fresh arc seed) it solves, taken in turn from one replan to the
+    /// next (3: all of them every replan).
+    pub alternatives: usize,
     pub max_knots: usize,
     pub cold_horizons_s: Vec<f64>,
     /// Real-time iteration for the connector too: a warm replan's solves (its warm horizons and its fresh arc
@@ -320,6 +324,12 @@ impl OptimizerConfig {
             c.n_min as f64,
             c.n_min >= 1 && c.n_min <= c.n_max,
             "expected 1 <= n_min <= n_max",
+        )?;
+        check(
+            "optimizer.connect.alternatives",
+            c.alternatives as f64,
+            c.alternatives <= 3,
+            "expected 0 <= alternatives <= 3",
         )?;
         check(
             "optimizer.connect.max_knots",

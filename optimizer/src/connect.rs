@@ -16,13 +16,14 @@
 //! **Search over n.** The first plan (no warm start) solves every horizon of `cold_horizons_s`, each from a
 //! geometric seed: the circular arc tangent to the car's heading through the goal, driven with a half-sine
 //! speed profile that covers its length in `n τ` and ends at rest. Each later plan shifts the last best plan
-//! by the elapsed steps `k` (its horizon becomes `n₀ = n_best − k`, at least `n_min`) and solves the horizons
-//! `n₀ − n_search_step`, `n₀`, `n₀ + n_search_step` warm-started from it (truncated, or padded with its last
-//! control), plus `n₀` from a fresh arc seed (so a bad local minimum is left when a better one appears). The
-//! lowest total cost wins. `Plan::iterations` counts the Gauss-Newton iterations of all of them. A horizon
-//! longer than `max_knots` steps is parametrized by `max_knots` knots, linearly interpolated
-//! ([`Horizon`]): the Jacobian stays at `2 max_knots + 1` candidates (41) and `JᵀJ` at 40 × 40 whatever
-//! `n` is (warm starts are the shifted plan sampled at the knots).
+//! by the elapsed steps `k` (rounded; its horizon becomes `n₀ = n_best − k`, at least `n_min`) and solves `n₀`
+//! warm-started from it (truncated, or padded with its last control) and `alternatives` of
+//! `n₀ − n_search_step`, `n₀ + n_search_step` (warm) and `n₀` from a fresh arc seed (so a bad local minimum is
+//! left when a better one appears), taken in turn from one replan to the next. The lowest total cost wins.
+//! `Plan::iterations` counts the Gauss-Newton iterations of all of them. A horizon longer than `max_knots`
+//! steps is parametrized by `max_knots` knots, linearly interpolated ([`Horizon`]): the Jacobian stays at
+//! `2 max_knots + 1` candidates and `JᵀJ` at `2 max_knots` square whatever `n` is (warm starts are the shifted
+//! plan sampled at the knots).
 //!
 //! **Done.** Within `done_position_m`, `done_heading_rad` (mod 2π) and slower than `done_speed_mps`, the
 //! plan is `hold_steps` zero controls with status [`PlanStatus::Done`]; it stays done until the car is
@@ -141,6 +142,8 @@ pub struct Connector {
     prev_t_ns: Option<u64>,
     start: Vec<f64>,
     cand_n: Vec<(usize, bool)>,
+    /// Which alternative a warm replan solves first (they are taken in turn).
+    alt_turn: usize,
     out_controls: Vec<Control>,
     out_states: Vec<State>,
     done: bool,
@@ -180,6 +183,7 @@ impl Connector {
             prev_t_ns: None,
             start: vec![0.0; 2 * MAX_STEPS],
             cand_n: Vec::with_capacity(16),
+            alt_turn: 0,
             out_controls: vec![Control::default(); MAX_STEPS],
             out_states: vec![State::default(); MAX_STEPS],
             done: false,
@@ -294,12 +298,16 @@ impl Planner for Connector {
         if let Some(k) = warm {
             let n0 = (self.best_n - k).clamp(n_min, n_max);
             let step = self.cfg.n_search_step;
-            for n in [n0.saturating_sub(step).max(n_min), n0, (n0 + step).min(n_max)] {
-                if !self.cand_n.iter().any(|&(m, w)| m == n && w) {
-                    self.cand_n.push((n, true));
+            self.cand_n.push((n0, true));
+            let alternatives =
+                [(n0.saturating_sub(step).max(n_min), true), ((n0 + step).min(n_max), true), (n0, false)];
+            for i in 0..self.cfg.alternatives {
+                let c = alternatives[(self.alt_turn + i) % alternatives.len()];
+                if !self.cand_n.contains(&c) {
+                    self.cand_n.push(c);
                 }
             }
-            self.cand_n.push((n0, false));
+            self.alt_turn = (self.alt_turn + self.cfg.alternatives) % alternatives.len();
         } else {
             for &h in &self.cfg.cold_horizons_s {
                 let n = ((h / self.tau_s).round() as usize).clamp(n_min, n_max);

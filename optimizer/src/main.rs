@@ -138,6 +138,9 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut latest: Option<StateEstimate> = None;
     let mut planned_seq = None;
     let mut seq = 0u64;
+    // Reach: the first plan's time and the plans since, for the "at the goal" line (replan rate).
+    let reaching = matches!(task, Task::Reach { .. });
+    let (mut reach_t0, mut reach_plans, mut at_goal) = (None, 0u64, false);
     let mut times = SolveTimes::new();
     let (mut errors, mut waits, mut sent) = (0u64, 0u64, 0u64);
     let mut resting = false;
@@ -216,6 +219,22 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
                         eprintln!("fkd-optimizer: {laps} laps driven: bringing the car to rest");
                         rest_plan(&mut plan, &hist);
                     }
+                }
+                if reaching && !resting {
+                    let now = clock.now_ns();
+                    let t0 = *reach_t0.get_or_insert(now);
+                    reach_plans += 1;
+                    let done = plan.status == PlanStatus::Done;
+                    if done && !at_goal {
+                        let s = (now - t0) as f64 * 1e-9;
+                        let (p50, p99, max) = times.summary_ms();
+                        eprintln!(
+                            "fkd-optimizer: at the goal {s:.2} s after the first plan: {reach_plans} plans, {:.1} \
+                             replans/s; solve p50 {p50:.2} ms, p99 {p99:.2} ms, max {max:.2} ms",
+                            (reach_plans - 1) as f64 / s.max(1e-9)
+                        );
+                    }
+                    at_goal = done;
                 }
                 seq += 1;
                 let m = control_plan(&plan, seq, clock.now_ns(), &origin, t_origin, tau_ns, solve_ns);

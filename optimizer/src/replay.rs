@@ -75,6 +75,15 @@ pub fn record(path: &Path, cfg: &OptimizerConfig) -> Vec<[State; HISTORY]> {
     out
 }
 
+/// The connector's search before issue 11 (the baseline of the benches): every warm replan solves all three
+/// alternatives to the shifted plan, with controls at up to 20 knots (41 rollouts a Jacobian).
+pub fn full_connect_search(cfg: &OptimizerConfig) -> OptimizerConfig {
+    let mut c = cfg.clone();
+    c.connect.alternatives = 3;
+    c.connect.max_knots = 20;
+    c
+}
+
 /// Histories of the U-turn to [`GOAL`] (one per replan, every [`CONNECT_EVERY`] periods) until the bicycle
 /// connector is done.
 pub fn record_u_turn(cfg: &OptimizerConfig) -> Vec<[State; HISTORY]> {

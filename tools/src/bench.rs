@@ -79,6 +79,8 @@ pub const KEYS: &[&str] = &[
     "connect_p99_ms",
     "connect_cold_p50_ms",
     "connect_mean_iterations",
+    "connect_full_search_p50_ms",
+    "connect_full_search_p99_ms",
     "rollout41_p50_ms",
     "follow_p99_rollouts",
     "connect_p99_rollouts",
@@ -702,6 +704,8 @@ struct Fkd {
     follow: replay::Timings,
     connect: replay::Timings,
     cold: replay::Timings,
+    /// The same replans with the search before issue 11 (`replay::full_connect_search`): the baseline.
+    connect_full: replay::Timings,
     rollout: replay::Timings,
 }
 
@@ -722,10 +726,13 @@ fn cycles(o: &Options, path: &Path) -> Cycles {
         eprintln!("fkd-bench: FKD {} (ONNX Runtime {})", m.path().display(), m.library().display());
         let follow = replay::follow_times(&mut Replay::new(Box::new(m), path, &cfg, &hists), warm, n);
         let u = replay::record_u_turn(&cfg);
-        let (connect, cold) = replay::connect_times(Box::new(load()?), &cfg, &u, if o.quick { 1 } else { 10 });
+        let runs = if o.quick { 1 } else { 10 };
+        let (connect, cold) = replay::connect_times(Box::new(load()?), &cfg, &u, runs);
+        let full = replay::full_connect_search(&cfg);
+        let (connect_full, _) = replay::connect_times(Box::new(load()?), &full, &u, runs);
         let mut m = load()?;
         let rollout = replay::rollout41_times(&mut m, &hists[hists.len() / 2], if o.quick { 30 } else { 300 });
-        Ok(Fkd { follow, connect, cold, rollout })
+        Ok(Fkd { follow, connect, cold, connect_full, rollout })
     })();
     Cycles { bicycle, fkd }
 }
@@ -849,6 +856,8 @@ pub fn run(o: &Options) -> Map<String, Value> {
     put("connect_p99_ms", f.map(|f| f.connect.p(0.99)));
     put("connect_cold_p50_ms", f.map(|f| f.cold.p(0.5)));
     put("connect_mean_iterations", f.map(|f| f.connect.mean_iterations));
+    put("connect_full_search_p50_ms", f.map(|f| f.connect_full.p(0.5)));
+    put("connect_full_search_p99_ms", f.map(|f| f.connect_full.p(0.99)));
     put("rollout41_p50_ms", f.map(|f| f.rollout.p(0.5)));
     put("follow_p99_rollouts", f.map(|f| f.follow.p(0.99) / f.rollout.p(0.5)));
     put("connect_p99_rollouts", f.map(|f| f.connect.p(0.99) / f.rollout.p(0.5)));

@@ -38,6 +38,7 @@ fn quick_run_reports_every_figure_finite_and_consistent() {
         ("follow_p50_ms", "follow_p99_ms"),
         ("bicycle_follow_p50_ms", "bicycle_follow_p99_ms"),
         ("connect_p50_ms", "connect_p99_ms"),
+        ("connect_full_search_p50_ms", "connect_full_search_p99_ms"),
         ("pipeline_overhead_p50_ms", "pipeline_overhead_p99_ms"),
     ] {
         assert!(f(p99) >= f(p50), "{p99} {} < {p50} {}", f(p99), f(p50));
