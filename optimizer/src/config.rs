@@ -106,6 +106,9 @@ pub struct FollowConfig {
     /// [m/s²], so a car that was stopped (a fault, the start) is not asked to be where it cannot be: a
     /// reference that starts at the requested speed made the plans overshoot it to catch up (up to 129 %).
     pub reference_accel_mps2: f64,
+    /// The free controls at most at this many knots, linearly interpolated between them (as the connector's
+    /// long horizons): the Jacobian is `2 knots + 1` rollouts. At least the free steps: one per step.
+    pub max_knots: usize,
     pub localizer_back_m: f64,
     pub localizer_ahead_m: f64,
 }
@@ -265,6 +268,12 @@ impl OptimizerConfig {
             f.horizon_s,
             f.horizon_s > 0.0 && f.horizon_s <= MAX_STEPS as f64 * 0.05 + 1e-9,
             "expected 0 < horizon_s <= 5 (100 steps of 0.05 s)",
+        )?;
+        check(
+            "optimizer.follow.max_knots",
+            f.max_knots as f64,
+            f.max_knots >= 2 && f.max_knots <= MAX_STEPS,
+            "expected 2 <= max_knots <= 100",
         )?;
         check(
             "optimizer.follow.v_min_mps",

@@ -221,6 +221,8 @@ pub struct PathFollower {
     tau_s: f64,
     reference: Vec<RefPoint>,
     params: Vec<f64>,
+    /// The warm or cold start sampled at the knots (`[optimizer.follow] max_knots`).
+    knot_params: Vec<f64>,
     /// Start time of the previous plan's first free (optimized) step: the warm start's reference.
     prev_t_ns: Option<u64>,
     /// Steps of the last plan that were committed (not optimized), and its free (optimized) steps.
@@ -277,6 +279,7 @@ impl PathFollower {
             tau_s,
             reference: vec![RefPoint::default(); MAX_STEPS],
             params: vec![0.0; 2 * n],
+            knot_params: vec![0.0; 2 * n],
             prev_t_ns: None,
             committed_steps: 0,
             free_steps: n,
@@ -410,7 +413,9 @@ impl Planner for PathFollower {
             cfg: &self.cfg,
         };
         let solver = if warm { self.solver.warm() } else { self.solver };
-        let r = self.engine.solve(&obj, self.map, Horizon::per_step(free), &self.params[..2 * free], &solver);
+        let hz = Horizon::with_max_knots(free, self.cfg.max_knots);
+        hz.sample(&self.params[..2 * free], &mut self.knot_params[..hz.params()]);
+        let r = self.engine.solve(&obj, self.map, hz, &self.knot_params[..hz.params()], &solver);
         self.engine.set_committed(&[]);
         let solved = match r {
             Ok(s) => s,
@@ -424,7 +429,7 @@ impl Planner for PathFollower {
             self.prev_t_ns = None;
             return Err(PlanError::NonFinitePlan("the best plan has a non-finite control or state".into()));
         }
-        self.params[..2 * free].copy_from_slice(&e.best_params[..2 * free]);
+        hz.expand(&e.best_params[..hz.params()], &mut self.params[..2 * free]);
         pad_params(&mut self.params, free);
         self.prev_t_ns = Some(t_free_ns);
         self.last = Some(solved);

@@ -121,6 +121,25 @@ impl Horizon {
         }
     }
 
+    /// Knot parameters (`2 knots`) sampled from per-step ones (`2n`), linearly between steps: the start of a
+    /// solve on this horizon from a per-step plan. [`Horizon::expand`] then `sample` gives the knots back where
+    /// they fall on steps; a knot between two steps reads the line between them.
+    pub fn sample(&self, per_step: &[f64], out: &mut [f64]) {
+        if self.knots == self.n {
+            out[..2 * self.n].copy_from_slice(&per_step[..2 * self.n]);
+            return;
+        }
+        for j in 0..self.knots {
+            let f = self.knot_step(j);
+            let i = (f.floor() as usize).min(self.n - 1);
+            let t = f - i as f64;
+            let i1 = (i + 1).min(self.n - 1);
+            for c in 0..2 {
+                out[2 * j + c] = per_step[2 * i + c] + t * (per_step[2 * i1 + c] - per_step[2 * i + c]);
+            }
+        }
+    }
+
     /// Per-step parameters (`2n`) from knot parameters (`2 knots`).
     pub fn expand(&self, kp: &[f64], out: &mut [f64]) {
         if self.knots == self.n {
@@ -1010,6 +1029,31 @@ mod tests {
         let mut out = vec![0.0; 24];
         hz.expand(&kp, &mut out);
         assert_eq!(out, kp);
+        let mut back = vec![0.0; 24];
+        hz.sample(&out, &mut back);
+        assert_eq!(back, kp);
+    }
+
+    #[test]
+    fn sampling_at_the_knots_inverts_expanding_and_reads_between_steps() {
+        // Knots on every other step of 19: expanded and sampled back, they are the knots again.
+        let hz = Horizon::with_max_knots(19, 10);
+        let kp: Vec<f64> = (0..20).map(|i| (i as f64 * 0.7).sin()).collect();
+        let mut per_step = vec![0.0; 38];
+        hz.expand(&kp, &mut per_step);
+        let mut back = vec![0.0; 20];
+        hz.sample(&per_step, &mut back);
+        for (a, b) in kp.iter().zip(&back) {
+            assert!((a - b).abs() < 1e-12, "{kp:?} -> {back:?}");
+        }
+        // 18 steps: a per-step ramp sampled at knot j reads the ramp at step j * 17 / 9 (between two steps).
+        let hz = Horizon::with_max_knots(18, 10);
+        let ramp: Vec<f64> = (0..18).flat_map(|i| [i as f64, -(i as f64)]).collect();
+        hz.sample(&ramp, &mut back);
+        for j in 0..10 {
+            let f = j as f64 * 17.0 / 9.0;
+            assert!((back[2 * j] - f).abs() < 1e-12 && (back[2 * j + 1] + f).abs() < 1e-12, "knot {j}");
+        }
     }
 
     #[test]
