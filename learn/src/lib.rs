@@ -8,6 +8,8 @@ pub mod features;
 pub mod frame;
 pub mod mlp;
 pub mod model;
+#[cfg(feature = "train")]
+pub mod native;
 pub mod onnx_export;
 pub mod onnx_model;
 #[cfg(feature = "train")]

@@ -44,6 +44,7 @@ use crate::dataset::{Dataset, DatasetConfig, DatasetCounts, Window, CHUNKS, HORI
 use crate::features::{self, FkdLayout, FKD_IN, FKD_IN_V2, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::{Dense, MlpWeights};
 use crate::model::{ForwardModel, KinematicBicycle, CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
+use crate::native;
 
 pub type Result<T> = std::result::Result<T, TrainError>;
 
@@ -55,6 +56,17 @@ pub enum TrainError {
     Config(String),
     #[error("training diverged: the {model} loss became {loss} in epoch {epoch}")]
     Diverged { model: &'static str, loss: f32, epoch: usize },
+}
+
+/// The implementation of the training step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Backend {
+    /// [`crate::native`]: forward, backward and Adam written out over preallocated buffers, the batch split
+    /// over threads (3-4x candle's throughput here).
+    Native,
+    /// candle's autograd on one thread: the reference the native step is tested against.
+    Candle,
 }
 
 /// Hyper-parameters.
@@ -78,6 +90,11 @@ pub struct TrainConfig {
     /// blow its gradient up and Adam's moments with it, and the training never recovers (seen at epoch 10 of
     /// a 40-epoch run: loss 0.5 -> 5e9).
     pub max_grad_norm: f64,
+    /// Which implementation takes the training steps (the same loss, gradients and Adam).
+    pub backend: Backend,
+    /// Threads of a native step (None: `FKD_TRAIN_THREADS`, else the available cores); the weights do not
+    /// depend on it beyond float summation order.
+    pub threads: Option<usize>,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -95,6 +112,8 @@ impl Default for TrainConfig {
             seed: 0,
             fkd_layout: FkdLayout::V1,
             max_grad_norm: 10.0,
+            backend: Backend::Native,
+            threads: None,
             progress: false,
         }
     }
@@ -420,6 +439,16 @@ impl Rows {
         self.n += 1;
     }
 
+    /// Empty, keeping the buffers.
+    pub fn clear(&mut self) {
+        self.n = 0;
+        for v in
+            [&mut self.hist, &mut self.controls, &mut self.past, &mut self.future, &mut self.ikd_in, &mut self.ikd_out]
+        {
+            v.clear();
+        }
+    }
+
     pub fn from_windows<'a>(ws: impl IntoIterator<Item = &'a Window>) -> Self {
         let mut r = Self::default();
         ws.into_iter().for_each(|w| r.push(w));
@@ -665,22 +694,141 @@ impl ValSet {
     }
 }
 
+/// One optimizer step and the validation loss of a model in training: candle's graph or the hand-written
+/// step of [`crate::native`].
+trait Learner {
+    /// Loss of the batch, then one Adam step at `lr` on its gradient clipped to `max_grad_norm`; returns the
+    /// loss and the gradient's norm before clipping.
+    fn step(&mut self, rows: &Rows, lr: f64, max_grad_norm: f64) -> Result<(f32, f64)>;
+    fn val_loss(&mut self, val: &ValSet) -> Result<f32>;
+}
+
+struct CandleLearner {
+    net: Trainable,
+    loss: Loss,
+    vars: Vec<Var>,
+    opt: AdamW,
+}
+
+impl CandleLearner {
+    fn new(net: Trainable, loss: Loss, lr: f64) -> Result<Self> {
+        let vars = net.vars();
+        let opt = AdamW::new(vars.clone(), ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() })?;
+        Ok(Self { net, loss, vars, opt })
+    }
+}
+
+impl Learner for CandleLearner {
+    fn step(&mut self, rows: &Rows, lr: f64, max_grad_norm: f64) -> Result<(f32, f64)> {
+        let l = self.loss.batch(&self.net.mlp()?, rows, &self.net.dev)?;
+        self.opt.set_learning_rate(lr);
+        let mut grads = l.backward()?;
+        let gn = clip_gradients(&mut grads, &self.vars, max_grad_norm)?;
+        self.opt.step(&grads)?;
+        Ok((l.to_scalar::<f32>()?, gn))
+    }
+    fn val_loss(&mut self, val: &ValSet) -> Result<f32> {
+        val.loss(&self.loss, &self.net.mlp_detached()?, &self.net.dev)
+    }
+}
+
+/// The hand-written training step ([`crate::native`]): the parameters, Adam's moments and one scratch per
+/// thread, allocated once.
+struct NativeLearner {
+    params: native::Params,
+    norm: Normalization,
+    inv_scale: Vec<f32>,
+    task: native::Task,
+    adam: native::Adam,
+    scratch: Vec<native::Scratch>,
+}
+
+impl NativeLearner {
+    fn new(init: &MlpWeights, inv_scale: Vec<f32>, task: native::Task, batch: usize, threads: usize) -> Self {
+        let params = native::Params::of(init);
+        let threads = threads.clamp(1, batch.max(1));
+        let rows = batch.div_ceil(threads);
+        Self {
+            adam: native::Adam::new(&params),
+            scratch: (0..threads).map(|_| native::Scratch::new(&params.sizes, rows)).collect(),
+            norm: Normalization::of(init),
+            inv_scale,
+            task,
+            params,
+        }
+    }
+    fn weights(&self) -> MlpWeights {
+        self.params.to_weights(&self.norm)
+    }
+}
+
+impl Learner for NativeLearner {
+    fn step(&mut self, rows: &Rows, lr: f64, max_grad_norm: f64) -> Result<(f32, f64)> {
+        let net = native::Net { params: &self.params, norm: &self.norm, inv_scale: &self.inv_scale, task: self.task };
+        let loss = native::batch_loss(&net, rows, &mut self.scratch, true);
+        let g = &mut self.scratch[0].grads;
+        let gn = native::clip(g, max_grad_norm);
+        self.adam.step(&mut self.params, g, lr);
+        Ok((loss as f32, gn))
+    }
+    fn val_loss(&mut self, val: &ValSet) -> Result<f32> {
+        let (mut sum, mut n) = (0f64, 0usize);
+        for r in &val.batches {
+            let net =
+                native::Net { params: &self.params, norm: &self.norm, inv_scale: &self.inv_scale, task: self.task };
+            sum += native::batch_loss(&net, r, &mut self.scratch, false) * r.n as f64;
+            n += r.n;
+        }
+        Ok((sum / n.max(1) as f64) as f32)
+    }
+}
+
+/// 1 / the loss scale per output column: the FKD's per rollout column ([`fkd_loss_scale`]), the IKD's the
+/// output standard deviations.
+fn native_inv_scale(norm: &Normalization, task: native::Task) -> Vec<f32> {
+    let s = match task {
+        native::Task::Fkd => fkd_loss_scale(norm),
+        native::Task::Ikd => norm.out_std.clone(),
+    };
+    s.iter().map(|v| 1.0 / v).collect()
+}
+
+/// One backend's training step on a network, for benchmarks (`benches/train_step.rs`): the FKD when the
+/// network has 60 outputs, else the IKD.
+pub struct Stepper(Box<dyn Learner>);
+
+impl Stepper {
+    pub fn new(backend: Backend, init: &MlpWeights, batch: usize, threads: usize) -> Result<Self> {
+        let (kind, task) =
+            if init.outputs() == FKD_OUT { (Kind::Fkd, native::Task::Fkd) } else { (Kind::Ikd, native::Task::Ikd) };
+        let norm = Normalization::of(init);
+        let inv = native_inv_scale(&norm, task);
+        Ok(Self(match backend {
+            Backend::Native => Box::new(NativeLearner::new(init, inv, task, batch, threads)),
+            Backend::Candle => {
+                let loss = Loss { kind, inv_scale: row(&inv, &Device::Cpu)? };
+                Box::new(CandleLearner::new(Trainable::from_weights(init)?, loss, 1e-3)?)
+            }
+        }))
+    }
+
+    /// Loss, gradient, clipping to 10 and one Adam step on `rows`; returns the loss.
+    pub fn step(&mut self, rows: &Rows) -> Result<f32> {
+        Ok(self.0.step(rows, 1e-4, 10.0)?.0)
+    }
+}
+
 fn train_one(
     kind: Kind,
     ds: &Dataset,
     val: &ValSet,
-    net: &Trainable,
-    loss: &Loss,
+    learner: &mut dyn Learner,
     cfg: &TrainConfig,
 ) -> Result<ModelSummary> {
-    let dev = &net.dev;
     let name = match kind {
         Kind::Fkd => "fkd",
         Kind::Ikd => "ikd",
     };
-    let params = ParamsAdamW { lr: cfg.lr, weight_decay: 0.0, ..Default::default() };
-    let vars = net.vars();
-    let mut opt = AdamW::new(vars.clone(), params)?;
     let mut grad_norms: Vec<f64> = Vec::new();
     let n = ds.train_windows.len();
     let mut progress = Progress { on: cfg.progress, name, last: Instant::now() };
@@ -690,21 +838,17 @@ fn train_one(
     let mut samples = 0usize;
     let mut epochs = Vec::new();
     let total = cfg.epochs * n.div_ceil(cfg.batch);
+    let mut rows = Rows::default();
     for epoch in 0..cfg.epochs {
         let t_epoch = Instant::now();
         let order = epoch_order(cfg.seed, epoch, n);
         let (mut sum, mut seen) = (0f64, 0usize);
         for idx in order.chunks(cfg.batch) {
             let t0 = Instant::now();
-            let ws: Vec<Window> = idx.iter().map(|&i| ds.train_window(i)).collect();
-            let rows = Rows::from_windows(&ws);
-            let l = loss.batch(&net.mlp()?, &rows, dev)?;
-            opt.set_learning_rate(cosine_lr(cfg, iterations, total));
-            let mut grads = l.backward()?;
-            let gn = clip_gradients(&mut grads, &vars, cfg.max_grad_norm)?;
+            rows.clear();
+            idx.iter().for_each(|&i| rows.push(&ds.train_window(i)));
+            let (lv, gn) = learner.step(&rows, cosine_lr(cfg, iterations, total), cfg.max_grad_norm)?;
             grad_norms.push(gn);
-            opt.step(&grads)?;
-            let lv = l.to_scalar::<f32>()?;
             if !lv.is_finite() {
                 return Err(TrainError::Diverged { model: name, loss: lv, epoch: epoch + 1 });
             }
@@ -718,7 +862,7 @@ fn train_one(
             progress.update((epoch + 1, cfg.epochs), (seen, n), sum / seen as f64, rate, eta);
         }
         let train_loss = (sum / seen.max(1) as f64) as f32;
-        let val_loss = val.loss(loss, &net.mlp_detached()?, dev)?;
+        let val_loss = learner.val_loss(val)?;
         let e = EpochLoss { epoch: epoch + 1, train_loss, val_loss, seconds: t_epoch.elapsed().as_secs_f64() };
         progress.line(&format!(
             "{name} epoch {}/{}: train loss {:.5}, validation loss {:.5} ({:.1} s)",
@@ -818,10 +962,40 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     let fkd_loss = Loss { kind: Kind::Fkd, inv_scale: inv(fkd_loss_scale(&fkd_norm))? };
     let ikd_loss = Loss { kind: Kind::Ikd, inv_scale: inv(ikd_norm.out_std.clone())? };
 
-    let fkd_net = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
-    let fkd_summary = train_one(Kind::Fkd, ds, &val, &fkd_net, &fkd_loss, cfg)?;
-    let ikd_net = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
-    let ikd_summary = train_one(Kind::Ikd, ds, &val, &ikd_net, &ikd_loss, cfg)?;
+    let threads = match cfg.backend {
+        Backend::Native => cfg.threads.unwrap_or_else(native::threads),
+        Backend::Candle => candle_core::utils::get_num_threads(),
+    };
+    let fkd_init = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
+    let ikd_init = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
+    let (fkd_net, fkd_summary, ikd_net, ikd_summary) = match cfg.backend {
+        Backend::Candle => {
+            let mut fl = CandleLearner::new(fkd_init, fkd_loss, cfg.lr)?;
+            let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
+            let mut il = CandleLearner::new(ikd_init, ikd_loss, cfg.lr)?;
+            let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+            (fl.net, fs, il.net, is)
+        }
+        Backend::Native => {
+            let mut fl = NativeLearner::new(
+                &fkd_init.export()?,
+                native_inv_scale(&fkd_init.norm, native::Task::Fkd),
+                native::Task::Fkd,
+                cfg.batch,
+                threads,
+            );
+            let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
+            let mut il = NativeLearner::new(
+                &ikd_init.export()?,
+                native_inv_scale(&ikd_init.norm, native::Task::Ikd),
+                native::Task::Ikd,
+                cfg.batch,
+                threads,
+            );
+            let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+            (Trainable::from_weights(&fl.weights())?, fs, Trainable::from_weights(&il.weights())?, is)
+        }
+    };
 
     let fkd = fkd_net.export()?;
     let ikd = ikd_net.export()?;
@@ -831,7 +1005,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         data: ds.counts.clone(),
         dataset_config: ds.config.clone(),
         train_config: cfg.clone(),
-        threads: candle_core::utils::get_num_threads(),
+        threads,
         fkd: fkd_summary,
         ikd: ikd_summary,
         ikd_val_rmse_v: rv,
@@ -1005,7 +1179,8 @@ mod tests {
 
     /// Random weights of every layer (a fresh network's last layer is zero), exported and loaded back.
     fn random_net(rng: &mut impl Rng, norm: Normalization, hidden: usize, layers: usize, gain: f32) -> Trainable {
-        let mut w = Trainable::new(norm.in_mean.len(), FKD_OUT, hidden, layers, norm, 0).unwrap().export().unwrap();
+        let (n_in, n_out) = (norm.in_mean.len(), norm.out_mean.len());
+        let mut w = Trainable::new(n_in, n_out, hidden, layers, norm, 0).unwrap().export().unwrap();
         for l in &mut w.layers {
             let b = gain * (3.0 / l.inputs as f32).sqrt();
             l.weight.iter_mut().for_each(|v| *v = rng.random_range(-b..b));
@@ -1167,6 +1342,8 @@ mod tests {
             seed: 5,
             fkd_layout: FkdLayout::V1,
             max_grad_norm: 10.0,
+            backend: Backend::Native,
+            threads: None,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
@@ -1227,6 +1404,8 @@ mod tests {
             seed: 3,
             fkd_layout: FkdLayout::V1,
             max_grad_norm: 10.0,
+            backend: Backend::Native,
+            threads: None,
             progress: false,
         };
         let v1 = train(&ds, &cfg).unwrap();
@@ -1255,6 +1434,100 @@ mod tests {
         let ga = g.get(a.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
         let gb = g.get(b.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
         assert!((ga[0] - 0.6).abs() < 1e-6 && ga[1] == 0.0 && (gb[0] - 0.8).abs() < 1e-6, "{ga:?} {gb:?}");
+    }
+
+    /// A batch of random rows (every column a plausible magnitude; the rows need not be a real window).
+    fn random_rows(rng: &mut impl Rng, n: usize) -> Rows {
+        let mut v = |k: usize, a: f32| (0..k).map(|_| rng.random_range(-a..a)).collect::<Vec<f32>>();
+        Rows {
+            n,
+            hist: v(n * 60, 1.0),
+            controls: v(n * 120, 2.0),
+            past: v(n * 20, 2.0),
+            future: v(n * 360, 2.0),
+            ikd_in: v(n * IKD_IN, 1.0),
+            ikd_out: v(n * IKD_OUT, 2.0),
+        }
+    }
+
+    /// candle's loss and gradients of `net` on `rows`, and the native step's with `threads` scratches of
+    /// `per` rows each.
+    fn both_gradients(net: &Trainable, loss: &Loss, task: native::Task, rows: &Rows, threads: usize, per: usize) {
+        let l = loss.batch(&net.mlp().unwrap(), rows, &Device::Cpu).unwrap();
+        let grads = l.backward().unwrap();
+        let w = net.export().unwrap();
+        let params = native::Params::of(&w);
+        let inv = loss.inv_scale.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let n = native::Net { params: &params, norm: &net.norm, inv_scale: &inv, task };
+        let mut scratch: Vec<_> = (0..threads).map(|_| native::Scratch::new(&params.sizes, per)).collect();
+        let nl = native::batch_loss(&n, rows, &mut scratch, true);
+        let cl = l.to_scalar::<f32>().unwrap() as f64;
+        assert!((nl - cl).abs() <= 1e-4 * cl.abs(), "{task:?} loss: native {nl}, candle {cl}");
+        for (i, ((cw, cb), (nw, nb))) in net.params.iter().zip(&scratch[0].grads.layers).enumerate() {
+            for (what, cv, nv) in [("weight", cw, nw), ("bias", cb, nb)] {
+                let c = grads.get(cv.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                let scale = c.iter().fold(0f32, |m, v| m.max(v.abs()));
+                let worst = c.iter().zip(nv).fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+                assert!(scale > 0.0, "{task:?} layer {i} {what}: a zero gradient tests nothing");
+                assert!(
+                    worst <= 2e-3 * scale,
+                    "{task:?} layer {i} {what}: largest difference {worst}, largest gradient {scale}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn the_native_step_has_candles_loss_and_gradients() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(17);
+        let rows = random_rows(&mut rng, 37);
+        for layout in [FkdLayout::V1, FkdLayout::V2] {
+            let norm = random_norm(&mut rng, layout.inputs(), FKD_OUT);
+            let net = random_net(&mut rng, norm, 48, 3, 0.9);
+            let inv: Vec<f32> = fkd_loss_scale(&net.norm).iter().map(|v| 1.0 / v).collect();
+            let loss = Loss { kind: Kind::Fkd, inv_scale: row(&inv, &Device::Cpu).unwrap() };
+            // One thread with room for every row; three threads of 13 rows; two of 8 (each in pieces).
+            for (threads, per) in [(1, 64), (3, 13), (2, 8)] {
+                both_gradients(&net, &loss, native::Task::Fkd, &rows, threads, per);
+            }
+        }
+        let norm = random_norm(&mut rng, IKD_IN, IKD_OUT);
+        let net = random_net(&mut rng, norm, 48, 3, 0.9);
+        let inv: Vec<f32> = net.norm.out_std.iter().map(|v| 1.0 / v).collect();
+        let loss = Loss { kind: Kind::Ikd, inv_scale: row(&inv, &Device::Cpu).unwrap() };
+        both_gradients(&net, &loss, native::Task::Ikd, &rows, 2, 20);
+    }
+
+    #[test]
+    fn native_and_candle_steps_move_the_weights_alike() {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let rows = random_rows(&mut rng, 24);
+        let norm = random_norm(&mut rng, FKD_IN_V2, FKD_OUT);
+        let init = random_net(&mut rng, norm, 32, 2, 0.9);
+        let inv: Vec<f32> = fkd_loss_scale(&init.norm).iter().map(|v| 1.0 / v).collect();
+        let loss = Loss { kind: Kind::Fkd, inv_scale: row(&inv, &Device::Cpu).unwrap() };
+        let w0 = init.export().unwrap();
+        let mut native = NativeLearner::new(&w0, inv.clone(), native::Task::Fkd, 24, 2);
+        let mut candle = CandleLearner::new(Trainable::from_weights(&w0).unwrap(), loss, 1e-3).unwrap();
+        for (k, lr) in [1e-3, 5e-4, 2e-4].into_iter().enumerate() {
+            // Clipped at the first two steps (a random network's gradient is large), not at the third.
+            let max = if k < 2 { 1.0 } else { 0.0 };
+            let (ln, gn) = native.step(&rows, lr, max).unwrap();
+            let (lc, gc) = candle.step(&rows, lr, max).unwrap();
+            assert!(
+                (ln - lc).abs() <= 1e-4 * lc.abs() && (gn - gc).abs() <= 1e-3 * gc,
+                "step {k}: {ln} {lc} {gn} {gc}"
+            );
+        }
+        let (wn, wc) = (native.weights(), candle.net.export().unwrap());
+        let mut moved = 0f32;
+        for ((n, c), o) in wn.layers.iter().zip(&wc.layers).zip(&w0.layers) {
+            for ((a, b), z) in n.weight.iter().zip(&c.weight).zip(&o.weight) {
+                assert!((a - b).abs() <= 1e-5 + 1e-3 * (b - z).abs(), "native {a}, candle {b}, start {z}");
+                moved = moved.max((b - z).abs());
+            }
+        }
+        assert!(moved > 1e-4, "the steps moved the weights by {moved} at most");
     }
 
     #[test]

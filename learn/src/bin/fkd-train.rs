@@ -6,7 +6,7 @@ use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
 use fkd_learn::features::FkdLayout;
 use fkd_learn::onnx_export::export_trained;
-use fkd_learn::train::{train, TrainConfig, TrainSummary};
+use fkd_learn::train::{train, Backend, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -65,6 +65,13 @@ struct Args {
     /// an RNN, and one runaway batch can otherwise wreck a training run.
     #[arg(long, default_value_t = 10.0)]
     max_grad_norm: f64,
+    /// The training step's implementation: native (forward, backward and Adam written out, the batch split
+    /// over threads) or candle (autograd, one thread; the reference, 3-4x slower).
+    #[arg(long, value_enum, default_value = "native")]
+    backend: Backend,
+    /// Threads of a native step (default: FKD_TRAIN_THREADS, else every core).
+    #[arg(long)]
+    threads: Option<usize>,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -100,6 +107,8 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         seed: a.seed,
         fkd_layout: a.layout,
         max_grad_norm: a.max_grad_norm,
+        backend: a.backend,
+        threads: a.threads,
         progress: !a.quiet,
     };
     tcfg.validate()?;
