@@ -91,34 +91,15 @@ impl Params {
     }
 }
 
-/// `c [m x n] = a [m x k] · bᵀ` with `b` row-major `[n x k]` (a layer's weight), `beta` times `c` added.
-fn mm_abt(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
-    debug_assert!(a.len() >= m * k && b.len() >= n * k && c.len() >= m * n);
-    // SAFETY: the slices hold the strided extents (checked above in debug; sizes come from `Params::sizes`).
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            k as isize,
-            1,
-            b.as_ptr(),
-            1,
-            k as isize,
-            beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
-}
+/// A matrix operand: its floats and strides (row, column).
+type Operand<'a> = (&'a [f32], usize, usize);
 
-/// `c [m x n] = a [m x k] · b [k x n]`, all row-major.
-fn mm_ab(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut [f32]) {
-    debug_assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n);
-    // SAFETY: as in `mm_abt`.
+/// `c [m x n] = a [m x k] · b [k x n] + beta c`, `a` and `b` strided (a transpose is a swap of strides), `c`
+/// row-major.
+fn gemm(m: usize, k: usize, n: usize, (a, rsa, csa): Operand, (b, rsb, csb): Operand, beta: f32, c: &mut [f32]) {
+    let end = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs + 1;
+    assert!(a.len() >= end(m, k, rsa, csa) && b.len() >= end(k, n, rsb, csb) && c.len() >= m * n);
+    // SAFETY: every element the strides reach lies in its slice (asserted above).
     unsafe {
         matrixmultiply::sgemm(
             m,
@@ -126,36 +107,12 @@ fn mm_ab(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], beta: f32, c: &mut 
             n,
             1.0,
             a.as_ptr(),
-            k as isize,
-            1,
+            rsa as isize,
+            csa as isize,
             b.as_ptr(),
-            n as isize,
-            1,
+            rsb as isize,
+            csb as isize,
             beta,
-            c.as_mut_ptr(),
-            n as isize,
-            1,
-        )
-    }
-}
-
-/// `c [m x n] += aᵀ · b` with `a` row-major `[k x m]`, `b` row-major `[k x n]` (a weight gradient).
-fn mm_atb_acc(m: usize, k: usize, n: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    debug_assert!(a.len() >= k * m && b.len() >= k * n && c.len() >= m * n);
-    // SAFETY: as in `mm_abt`.
-    unsafe {
-        matrixmultiply::sgemm(
-            m,
-            k,
-            n,
-            1.0,
-            a.as_ptr(),
-            1,
-            m as isize,
-            b.as_ptr(),
-            n as isize,
-            1,
-            1.0,
             c.as_mut_ptr(),
             n as isize,
             1,
@@ -182,7 +139,7 @@ fn forward(p: &Params, call: &mut Call, n: usize) {
         let (i, o) = (p.sizes[l], p.sizes[l + 1]);
         let (lo, hi) = call.acts.split_at_mut(l + 1);
         let (x, z) = (&lo[l][..n * i], &mut hi[0][..n * o]);
-        mm_abt(n, i, o, x, w, 0.0, z);
+        gemm(n, i, o, (x, i, 1), (w, 1, i), 0.0, z); // x · Wᵀ
         for r in z.chunks_exact_mut(o) {
             r.iter_mut().zip(b).for_each(|(v, b)| *v += b);
             if l < last {
@@ -200,12 +157,12 @@ fn backward(p: &Params, call: &Call, n: usize, dz: &mut Vec<f32>, dh: &mut Vec<f
         let (i, o) = (p.sizes[l], p.sizes[l + 1]);
         let x = &call.acts[l][..n * i];
         let (gw, gb) = &mut g.layers[l];
-        mm_atb_acc(o, n, i, &dz[..n * o], x, gw);
+        gemm(o, n, i, (&dz[..n * o], 1, o), (x, i, 1), 1.0, gw); // += dzᵀ · x
         for r in dz[..n * o].chunks_exact(o) {
             gb.iter_mut().zip(r).for_each(|(a, v)| *a += v);
         }
         let w = &p.layers[l].0;
-        mm_ab(n, o, i, &dz[..n * o], w, 0.0, &mut dh[..n * i]);
+        gemm(n, o, i, (&dz[..n * o], o, 1), (w, i, 1), 0.0, &mut dh[..n * i]); // dz · W
         if l > 0 {
             // Through the ReLU of layer l - 1: its output is `x`.
             for (d, a) in dh[..n * i].iter_mut().zip(x) {
