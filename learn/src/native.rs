@@ -1,6 +1,6 @@
 //! The training step written out by hand: forward, backward and Adam of the MLP over preallocated buffers,
 //! the batch split across threads. The same loss and gradients as the candle graph of [`crate::train`]
-//! (`train::tests` compares them), 3–4× its throughput on this project's 2-core machines
+//! (`train::tests` compares them), 2.5× its throughput on this project's 2-core machines
 //! (`cargo bench -p fkd-learn --bench train_step`): candle spends most of a step outside its matrix products
 //! (one small tensor per frame column, per call), and on 2 cores its worker pool cannot be used (see
 //! fkd-train's `main`).

@@ -63,7 +63,7 @@ pub enum TrainError {
 #[serde(rename_all = "lowercase")]
 pub enum Backend {
     /// [`crate::native`]: forward, backward and Adam written out over preallocated buffers, the batch split
-    /// over threads (3-4x candle's throughput here).
+    /// over threads (2.5x candle's throughput on 2 cores).
     Native,
     /// candle's autograd on one thread: the reference the native step is tested against.
     Candle,

@@ -66,7 +66,7 @@ struct Args {
     #[arg(long, default_value_t = 10.0)]
     max_grad_norm: f64,
     /// The training step's implementation: native (forward, backward and Adam written out, the batch split
-    /// over threads) or candle (autograd, one thread; the reference, 3-4x slower).
+    /// over threads) or candle (autograd, one thread; the reference, 2.5x slower on 2 cores).
     #[arg(long, value_enum, default_value = "native")]
     backend: Backend,
     /// Threads of a native step (default: FKD_TRAIN_THREADS, else every core).
