@@ -630,12 +630,8 @@ fn fmt_s(s: f64) -> String {
     }
 }
 
-/// Which model a training loop trains.
-#[derive(Clone, Copy)]
-enum Kind {
-    Fkd,
-    Ikd,
-}
+/// Which model a training loop trains (the native step's enum: one for both backends).
+use crate::native::Task as Kind;
 
 struct Loss {
     kind: Kind,
@@ -738,21 +734,22 @@ struct NativeLearner {
     params: native::Params,
     norm: Normalization,
     inv_scale: Vec<f32>,
-    task: native::Task,
+    task: Kind,
     adam: native::Adam,
     scratch: Vec<native::Scratch>,
 }
 
 impl NativeLearner {
-    fn new(init: &MlpWeights, inv_scale: Vec<f32>, task: native::Task, batch: usize, threads: usize) -> Self {
+    fn new(init: &MlpWeights, task: Kind, batch: usize, threads: usize) -> Self {
         let params = native::Params::of(init);
+        let norm = Normalization::of(init);
         let threads = threads.clamp(1, batch.max(1));
         let rows = batch.div_ceil(threads);
         Self {
             adam: native::Adam::new(&params),
             scratch: (0..threads).map(|_| native::Scratch::new(&params.sizes, rows)).collect(),
-            norm: Normalization::of(init),
-            inv_scale,
+            inv_scale: inv_loss_scale(&norm, task),
+            norm,
             task,
             params,
         }
@@ -783,12 +780,12 @@ impl Learner for NativeLearner {
     }
 }
 
-/// 1 / the loss scale per output column: the FKD's per rollout column ([`fkd_loss_scale`]), the IKD's the
-/// output standard deviations.
-fn native_inv_scale(norm: &Normalization, task: native::Task) -> Vec<f32> {
-    let s = match task {
-        native::Task::Fkd => fkd_loss_scale(norm),
-        native::Task::Ikd => norm.out_std.clone(),
+/// 1 / the loss scale per output column (both backends): the FKD's per rollout column ([`fkd_loss_scale`]),
+/// the IKD's the output standard deviations.
+fn inv_loss_scale(norm: &Normalization, kind: Kind) -> Vec<f32> {
+    let s = match kind {
+        Kind::Fkd => fkd_loss_scale(norm),
+        Kind::Ikd => norm.out_std.clone(),
     };
     s.iter().map(|v| 1.0 / v).collect()
 }
@@ -799,14 +796,12 @@ pub struct Stepper(Box<dyn Learner>);
 
 impl Stepper {
     pub fn new(backend: Backend, init: &MlpWeights, batch: usize, threads: usize) -> Result<Self> {
-        let (kind, task) =
-            if init.outputs() == FKD_OUT { (Kind::Fkd, native::Task::Fkd) } else { (Kind::Ikd, native::Task::Ikd) };
-        let norm = Normalization::of(init);
-        let inv = native_inv_scale(&norm, task);
+        let kind = if init.outputs() == FKD_OUT { Kind::Fkd } else { Kind::Ikd };
         Ok(Self(match backend {
-            Backend::Native => Box::new(NativeLearner::new(init, inv, task, batch, threads)),
+            Backend::Native => Box::new(NativeLearner::new(init, kind, batch, threads)),
             Backend::Candle => {
-                let loss = Loss { kind, inv_scale: row(&inv, &Device::Cpu)? };
+                let loss =
+                    Loss { kind, inv_scale: row(&inv_loss_scale(&Normalization::of(init), kind), &Device::Cpu)? };
                 Box::new(CandleLearner::new(Trainable::from_weights(init)?, loss, 1e-3)?)
             }
         }))
@@ -958,9 +953,8 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     let dev = Device::Cpu;
     let val = ValSet::new(ds, 1024);
 
-    let inv = |s: Vec<f32>| -> Result<Tensor> { row(&s.iter().map(|v| 1.0 / v).collect::<Vec<_>>(), &dev) };
-    let fkd_loss = Loss { kind: Kind::Fkd, inv_scale: inv(fkd_loss_scale(&fkd_norm))? };
-    let ikd_loss = Loss { kind: Kind::Ikd, inv_scale: inv(ikd_norm.out_std.clone())? };
+    let fkd_loss = Loss { kind: Kind::Fkd, inv_scale: row(&inv_loss_scale(&fkd_norm, Kind::Fkd), &dev)? };
+    let ikd_loss = Loss { kind: Kind::Ikd, inv_scale: row(&inv_loss_scale(&ikd_norm, Kind::Ikd), &dev)? };
 
     let threads = match cfg.backend {
         Backend::Native => cfg.threads.unwrap_or_else(native::threads),
@@ -977,21 +971,9 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
             (fl.net, fs, il.net, is)
         }
         Backend::Native => {
-            let mut fl = NativeLearner::new(
-                &fkd_init.export()?,
-                native_inv_scale(&fkd_init.norm, native::Task::Fkd),
-                native::Task::Fkd,
-                cfg.batch,
-                threads,
-            );
+            let mut fl = NativeLearner::new(&fkd_init.export()?, Kind::Fkd, cfg.batch, threads);
             let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            let mut il = NativeLearner::new(
-                &ikd_init.export()?,
-                native_inv_scale(&ikd_init.norm, native::Task::Ikd),
-                native::Task::Ikd,
-                cfg.batch,
-                threads,
-            );
+            let mut il = NativeLearner::new(&ikd_init.export()?, Kind::Ikd, cfg.batch, threads);
             let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
             (Trainable::from_weights(&fl.weights())?, fs, Trainable::from_weights(&il.weights())?, is)
         }
@@ -1507,7 +1489,7 @@ mod tests {
         let inv: Vec<f32> = fkd_loss_scale(&init.norm).iter().map(|v| 1.0 / v).collect();
         let loss = Loss { kind: Kind::Fkd, inv_scale: row(&inv, &Device::Cpu).unwrap() };
         let w0 = init.export().unwrap();
-        let mut native = NativeLearner::new(&w0, inv.clone(), native::Task::Fkd, 24, 2);
+        let mut native = NativeLearner::new(&w0, Kind::Fkd, 24, 2);
         let mut candle = CandleLearner::new(Trainable::from_weights(&w0).unwrap(), loss, 1e-3).unwrap();
         for (k, lr) in [1e-3, 5e-4, 2e-4].into_iter().enumerate() {
             // Clipped at the first two steps (a random network's gradient is large), not at the third.
