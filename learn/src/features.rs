@@ -16,6 +16,8 @@ use crate::model::{CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
 
 /// Floats of an FKD input row of layout v1 (and the first floats of a v2 row).
 pub const FKD_IN: usize = HISTORY * STATE_DIM + CHUNK * CONTROL_DIM;
+/// Where an FKD input row holds the call's commanded controls.
+pub const CONTROLS: std::ops::Range<usize> = HISTORY * STATE_DIM..FKD_IN;
 /// Floats of an FKD input row of layout v2: v1's, then the past controls.
 pub const FKD_IN_V2: usize = FKD_IN + HISTORY * CONTROL_DIM;
 pub const FKD_OUT: usize = CHUNK * STATE_DIM;
@@ -71,6 +73,59 @@ impl std::str::FromStr for FkdLayout {
             "v2" => Ok(FkdLayout::V2),
             _ => Err(format!("FKD layout `{s}`: expected v1 (past states, next controls) or v2 (also past controls)")),
         }
+    }
+}
+
+/// What an FKD adds to its network's output inside the exported graph (not part of the contract: the file
+/// still maps raw inputs to raw outputs, docs/onnx.md "Priors"). With a prior the network learns only the
+/// residual, the difference between the true next states and the prior's, so its output normalization is
+/// that of the residual.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum Prior {
+    /// The network's output is the prediction (the paper's).
+    #[default]
+    None,
+    /// [`unicycle_prior`]: the states a unicycle reaches driving the call's 10 commanded controls exactly.
+    Unicycle,
+}
+
+impl Prior {
+    /// Adds the prior's 10 states for one call's commanded `controls` (20 floats: what an FKD row holds at
+    /// `CONTROLS`) to the output row `y` (60 floats).
+    pub fn add(self, controls: &[f32], y: &mut [f32]) {
+        if self == Prior::Unicycle {
+            let mut p = [0f32; FKD_OUT];
+            unicycle_prior(controls, &mut p);
+            y.iter_mut().zip(p).for_each(|(v, q)| *v += q);
+        }
+    }
+
+    /// The `prior` metadata value written with a model (descriptive).
+    pub const fn metadata(self) -> &'static str {
+        match self {
+            Prior::None => "none",
+            Prior::Unicycle => "unicycle: the output adds the states a unicycle reaches on the 10 commanded controls",
+        }
+    }
+}
+
+/// The unicycle prior of one FKD call: from the origin of the call's frame, control `i` (`v, omega` of
+/// `controls[2i..2i+2]`) driven exactly for τ = 0.05 s (midpoint heading), state `k` of `out` (60 floats) is
+/// `x, y, theta` reached after `k + 1` controls, `vx = v`, `vy = 0`, `omega = omega` of the last of them.
+/// The exported graph computes the same (`onnx_export`, CumSum over the steps).
+pub fn unicycle_prior(controls: &[f32], out: &mut [f32]) {
+    assert!(controls.len() == CHUNK * CONTROL_DIM && out.len() == FKD_OUT, "unicycle_prior: bad sizes");
+    const TAU: f32 = 0.05;
+    let (mut x, mut y, mut th) = (0f32, 0f32, 0f32);
+    for i in 0..CHUNK {
+        let (v, w) = (controls[2 * i], controls[2 * i + 1]);
+        let dth = w * TAU;
+        th += dth;
+        let mid = th - 0.5 * dth;
+        x += v * TAU * mid.cos();
+        y += v * TAU * mid.sin();
+        out[i * STATE_DIM..(i + 1) * STATE_DIM].copy_from_slice(&[x, y, th, v, 0.0, w]);
     }
 }
 
@@ -173,6 +228,24 @@ pub fn ikd_output(row: &[f32], out: &mut [Control]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_unicycle_prior_drives_the_commanded_arc() {
+        // 10 steps of v = 2, omega = 1 for 0.5 s: an arc of radius 2 through 0.5 rad.
+        let c: Vec<f32> = (0..CHUNK).flat_map(|_| [2.0f32, 1.0]).collect();
+        let mut out = [0f32; FKD_OUT];
+        unicycle_prior(&c, &mut out);
+        let last = &out[FKD_OUT - STATE_DIM..];
+        assert!((last[2] - 0.5).abs() < 1e-6);
+        assert!((last[0] - 2.0 * 0.5f32.sin()).abs() < 1e-4, "{last:?}");
+        assert!((last[1] - 2.0 * (1.0 - 0.5f32.cos())).abs() < 1e-4, "{last:?}");
+        assert_eq!(&last[3..], &[2.0, 0.0, 1.0]);
+        // A step's own control: the first state after 0.05 s of v = 2, straight.
+        let mut c2 = c.clone();
+        c2[1] = 0.0;
+        unicycle_prior(&c2, &mut out);
+        assert_eq!(&out[..STATE_DIM], &[0.1, 0.0, 0.0, 2.0, 0.0, 0.0]);
+    }
 
     #[test]
     fn fkd_layout_and_round_trip() {

@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::features::{FkdLayout, Prior, CONTROLS, FKD_OUT};
+
 /// One fully connected layer: `y = W x + b` with `W` row-major `[out][in]` (candle's `Linear::weight()`
 /// layout, ONNX `Gemm` with `transB = 1`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -14,7 +16,7 @@ pub struct Dense {
 }
 
 /// An MLP with ReLU between layers (none after the last), and the normalization of its inputs and outputs:
-/// `net((x - in_mean) / in_std) * out_std + out_mean`.
+/// `net((x - in_mean) / in_std) * out_std + out_mean`, plus the FKD's `prior` of `x` where it has one.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct MlpWeights {
     pub layers: Vec<Dense>,
@@ -22,6 +24,9 @@ pub struct MlpWeights {
     pub in_std: Vec<f32>,
     pub out_mean: Vec<f32>,
     pub out_std: Vec<f32>,
+    /// What is added to the output (FKD only; absent in older files: none).
+    #[serde(default)]
+    pub prior: Prior,
 }
 
 impl MlpWeights {
@@ -67,6 +72,14 @@ impl MlpWeights {
                 return Err(format!("{name} has {} values, expected {n}", v.len()));
             }
         }
+        if self.prior != Prior::None && (FkdLayout::from_inputs(ni).is_none() || no != FKD_OUT) {
+            return Err(format!(
+                "a {:?} prior needs an FKD ({} or {} inputs, {FKD_OUT} outputs), not {ni} -> {no}",
+                self.prior,
+                FkdLayout::V1.inputs(),
+                FkdLayout::V2.inputs()
+            ));
+        }
         if self.in_std.iter().chain(&self.out_std).any(|s| !(*s > 0.0 && s.is_finite())) {
             return Err("a standard deviation is not a finite positive number".into());
         }
@@ -88,6 +101,9 @@ impl MlpWeights {
             }
             h = y;
         }
-        h.iter().zip(self.out_mean.iter().zip(&self.out_std)).map(|(v, (m, s))| v * s + m).collect()
+        let mut y: Vec<f32> =
+            h.iter().zip(self.out_mean.iter().zip(&self.out_std)).map(|(v, (m, s))| v * s + m).collect();
+        self.prior.add(&x[CONTROLS], &mut y);
+        y
     }
 }

@@ -15,6 +15,7 @@
 //! **IKD.** One call, loss the mean of `((y - target) · inv_scale)²`.
 
 use crate::dataset::CHUNKS;
+use crate::features::Prior;
 use crate::features::{FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::{Dense, MlpWeights};
 use crate::model::{CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
@@ -58,6 +59,7 @@ impl Params {
             in_std: norm.in_std.clone(),
             out_mean: norm.out_mean.clone(),
             out_std: norm.out_std.clone(),
+            prior: norm.prior,
         }
     }
 
@@ -278,6 +280,14 @@ impl Net<'_> {
             let y = &mut s.y[c];
             for (j, (v, q)) in y[..n * FKD_OUT].iter_mut().zip(&yn[..n * FKD_OUT]).enumerate() {
                 *v = q * os[j % FKD_OUT] + om[j % FKD_OUT];
+            }
+            if self.norm.prior != Prior::None {
+                // The prior depends on the call's controls only (data): a constant for the backward pass.
+                for r in 0..n {
+                    let g = r0 + r;
+                    let u = &b.controls[g * CHUNKS * U + c * U..g * CHUNKS * U + (c + 1) * U];
+                    self.norm.prior.add(u, &mut y[r * FKD_OUT..(r + 1) * FKD_OUT]);
+                }
             }
             // The pose of this call and the prediction in the window's frame.
             for r in 0..n {

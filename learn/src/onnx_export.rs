@@ -18,6 +18,7 @@ use std::path::Path;
 
 use prost::Message;
 
+use crate::features::Prior;
 use crate::mlp::MlpWeights;
 
 /// The ONNX IR version written (ONNX 1.10+; ONNX Runtime reads it).
@@ -45,6 +46,8 @@ pub enum ExportError {
 pub mod proto {
     /// `TensorProto.DataType.FLOAT`.
     pub const FLOAT: i32 = 1;
+    /// `TensorProto.DataType.INT64`.
+    pub const INT64: i32 = 7;
     /// `AttributeProto.AttributeType.INT`.
     pub const ATTR_INT: i32 = 2;
 
@@ -214,6 +217,63 @@ fn tensor(name: &str, dims: &[usize], values: &[f32]) -> TensorProto {
     }
 }
 
+fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorProto {
+    debug_assert_eq!(dims.iter().product::<usize>(), values.len());
+    TensorProto {
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: INT64,
+        name: name.into(),
+        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+    }
+}
+
+/// The nodes and constants of [`Prior::Unicycle`] over the graph's input: `prior.states` `[batch, 60]`, the
+/// same arithmetic as [`crate::features::unicycle_prior`] (a cumulative sum over the 10 steps).
+fn unicycle_nodes(init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>) -> &'static str {
+    let c0 = crate::features::CONTROLS.start as i64;
+    init.extend([
+        tensor_i64("prior.v_start", &[1], &[c0]),
+        tensor_i64("prior.omega_start", &[1], &[c0 + 1]),
+        tensor_i64("prior.end", &[1], &[crate::features::CONTROLS.end as i64]),
+        tensor_i64("prior.axis1", &[1], &[1]),
+        tensor_i64("prior.step2", &[1], &[2]),
+        tensor_i64("prior.cumsum_axis", &[], &[1]),
+        tensor_i64("prior.axis2", &[1], &[2]),
+        tensor_i64("prior.shape", &[2], &[-1, crate::features::FKD_OUT as i64]),
+        tensor("prior.tau", &[1], &[0.05]),
+        tensor("prior.half", &[1], &[0.5]),
+        tensor("prior.zero", &[1], &[0.0]),
+    ]);
+    let n = |op: &str, out: &str, ins: &[&str]| node(op, out, ins, out, vec![]);
+    nodes.extend([
+        n("Slice", "prior.v", &[INPUT_NAME, "prior.v_start", "prior.end", "prior.axis1", "prior.step2"]),
+        n("Slice", "prior.omega", &[INPUT_NAME, "prior.omega_start", "prior.end", "prior.axis1", "prior.step2"]),
+        n("Mul", "prior.dtheta", &["prior.omega", "prior.tau"]),
+        n("CumSum", "prior.theta", &["prior.dtheta", "prior.cumsum_axis"]),
+        n("Mul", "prior.half_dtheta", &["prior.dtheta", "prior.half"]),
+        n("Sub", "prior.mid", &["prior.theta", "prior.half_dtheta"]),
+        n("Cos", "prior.cos", &["prior.mid"]),
+        n("Sin", "prior.sin", &["prior.mid"]),
+        n("Mul", "prior.ds", &["prior.v", "prior.tau"]),
+        n("Mul", "prior.dx", &["prior.ds", "prior.cos"]),
+        n("Mul", "prior.dy", &["prior.ds", "prior.sin"]),
+        n("CumSum", "prior.x", &["prior.dx", "prior.cumsum_axis"]),
+        n("CumSum", "prior.y", &["prior.dy", "prior.cumsum_axis"]),
+        n("Mul", "prior.vy", &["prior.v", "prior.zero"]),
+    ]);
+    let cols = ["prior.x", "prior.y", "prior.theta", "prior.v", "prior.vy", "prior.omega"];
+    let mut stacked = Vec::new();
+    for c in cols {
+        let u = format!("{c}.column");
+        nodes.push(node("Unsqueeze", &u, &[c, "prior.axis2"], &u, vec![]));
+        stacked.push(u);
+    }
+    let refs: Vec<&str> = stacked.iter().map(|s| s.as_str()).collect();
+    nodes.push(node("Concat", "prior.steps", &refs, "prior.steps", vec![int_attr("axis", 2)]));
+    nodes.push(node("Reshape", "prior.states", &["prior.steps", "prior.shape"], "prior.states", vec![]));
+    "prior.states"
+}
+
 fn batch_input(name: &str, width: usize) -> ValueInfoProto {
     let dims = vec![
         Dimension { value: Some(dimension::Value::DimParam(BATCH_DIM.into())) },
@@ -301,7 +361,13 @@ pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Mode
         };
     }
     nodes.push(node("Mul", "denormalize_mul", &[&h, "out_std"], "y_scaled", vec![]));
-    nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], OUTPUT_NAME, vec![]));
+    if w.prior == Prior::None {
+        nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], OUTPUT_NAME, vec![]));
+    } else {
+        nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], "y_network", vec![]));
+        let p = unicycle_nodes(&mut init, &mut nodes);
+        nodes.push(node("Add", "prior_add", &["y_network", p], OUTPUT_NAME, vec![]));
+    }
 
     let sizes: Vec<String> =
         std::iter::once(ni).chain(w.layers.iter().map(|l| l.outputs)).map(|n| n.to_string()).collect();
@@ -311,7 +377,11 @@ pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Mode
         producer_version: env!("CARGO_PKG_VERSION").into(),
         domain: String::new(),
         model_version: 1,
-        doc_string: format!("MLP {} (ReLU), normalization inside the graph", sizes.join(" -> ")),
+        doc_string: format!(
+            "MLP {} (ReLU), normalization inside the graph{}",
+            sizes.join(" -> "),
+            if w.prior == Prior::None { "" } else { ", plus the unicycle prior of the commanded controls" }
+        ),
         graph: Some(GraphProto {
             node: nodes,
             name: "mlp".into(),
@@ -371,6 +441,7 @@ pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
         in_std: vals(ni, 0.5, 2.0),
         out_mean: vals(no, -0.5, 0.5),
         out_std: vals(no, 0.1, 1.0),
+        prior: Default::default(),
     }
 }
 
@@ -389,6 +460,7 @@ mod tests {
             in_std: vec![1.0, 2.0],
             out_mean: vec![5.0],
             out_std: vec![3.0],
+            prior: Default::default(),
         }
     }
 
@@ -497,6 +569,7 @@ pub fn export_trained(
         ))
     })?;
     let mut meta = crate::onnx_model::fkd_metadata_for(layout);
+    meta.push(("prior".into(), fkd.prior.metadata().into()));
     meta.extend(training_metadata(summary, "fkd"));
     write_onnx(&out.0, fkd, &meta)?;
     let mut meta = crate::onnx_model::ikd_metadata();

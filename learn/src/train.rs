@@ -41,7 +41,7 @@ use serde::Serialize;
 
 pub use crate::bands::*;
 use crate::dataset::{Dataset, DatasetConfig, DatasetCounts, Window, CHUNKS, HORIZON};
-use crate::features::{self, FkdLayout, FKD_IN, FKD_IN_V2, FKD_OUT, IKD_IN, IKD_OUT};
+use crate::features::{self, FkdLayout, Prior, FKD_IN, FKD_IN_V2, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::{Dense, MlpWeights};
 use crate::model::{ForwardModel, KinematicBicycle, CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
 use crate::native;
@@ -85,6 +85,8 @@ pub struct TrainConfig {
     pub seed: u64,
     /// The FKD's input layout: v1 (the paper's: past states, next controls) or v2 (also the past controls).
     pub fkd_layout: FkdLayout,
+    /// What the FKD adds to its network's output ([`Prior`]): the network then learns the residual.
+    pub prior: Prior,
     /// Gradients with a larger global L2 norm are scaled down to it before each Adam step (0: never). The
     /// FKD's training is a recurrence over 6 calls, an RNN: one batch whose rollout runs away can otherwise
     /// blow its gradient up and Adam's moments with it, and the training never recovers (seen at epoch 10 of
@@ -111,6 +113,7 @@ impl Default for TrainConfig {
             batch: 256,
             seed: 0,
             fkd_layout: FkdLayout::V1,
+            prior: Prior::None,
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
@@ -182,13 +185,14 @@ pub fn to_outer(pose: &Tensor, local: &Tensor) -> Result<Tensor> {
 // ---------------------------------------------------------------------------------------------------------
 // The network.
 
-/// Per-column normalization.
+/// Per-column normalization, and the FKD's prior: the fixed part of a model around its trainable network.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Normalization {
     pub in_mean: Vec<f32>,
     pub in_std: Vec<f32>,
     pub out_mean: Vec<f32>,
     pub out_std: Vec<f32>,
+    pub prior: Prior,
 }
 
 impl Normalization {
@@ -199,6 +203,7 @@ impl Normalization {
             in_std: w.in_std.clone(),
             out_mean: w.out_mean.clone(),
             out_std: w.out_std.clone(),
+            prior: w.prior,
         }
     }
 }
@@ -230,6 +235,7 @@ pub struct Mlp {
     in_std: Tensor,
     out_mean: Tensor,
     out_std: Tensor,
+    prior: Prior,
 }
 
 fn row(v: &[f32], dev: &Device) -> Result<Tensor> {
@@ -244,6 +250,7 @@ impl Mlp {
             in_std: row(&norm.in_std, dev)?,
             out_mean: row(&norm.out_mean, dev)?,
             out_std: row(&norm.out_std, dev)?,
+            prior: norm.prior,
         })
     }
 
@@ -288,9 +295,21 @@ impl Mlp {
         Ok(yn.broadcast_mul(&self.out_std)?.broadcast_add(&self.out_mean)?)
     }
 
-    /// Raw SI input `[B, in]` → raw SI output `[B, out]` (what the exported model computes).
+    /// Raw SI input `[B, in]` → raw SI output `[B, out]` (what the exported model computes). The prior is a
+    /// function of the input's commanded controls only, so it enters as a constant (no gradient through it:
+    /// none is needed, the controls are data).
     pub fn predict(&self, x: &Tensor) -> Result<Tensor> {
-        self.denormalize_output(&self.forward_normalized(&self.normalize_input(x)?)?)
+        let y = self.denormalize_output(&self.forward_normalized(&self.normalize_input(x)?)?)?;
+        if self.prior == Prior::None {
+            return Ok(y);
+        }
+        let (b, w) = x.dims2()?;
+        let xs = x.detach().flatten_all()?.to_vec1::<f32>()?;
+        let mut p = vec![0f32; b * FKD_OUT];
+        for (xr, pr) in xs.chunks_exact(w).zip(p.chunks_exact_mut(FKD_OUT)) {
+            self.prior.add(&xr[features::CONTROLS], pr);
+        }
+        Ok((y + Tensor::from_vec(p, (b, FKD_OUT), x.device())?)?)
     }
 
     /// Floats of an input row.
@@ -393,6 +412,7 @@ impl Trainable {
             in_std: self.norm.in_std.clone(),
             out_mean: self.norm.out_mean.clone(),
             out_std: self.norm.out_std.clone(),
+            prior: self.norm.prior,
         })
     }
 }
@@ -922,19 +942,28 @@ fn cosine_lr(cfg: &TrainConfig, i: usize, total: usize) -> f64 {
     cfg.lr_final + 0.5 * (cfg.lr - cfg.lr_final) * (1.0 + (std::f64::consts::PI * p.min(1.0)).cos())
 }
 
-/// Normalization of the FKD (first calls, of `layout`) and the IKD from the training windows.
-pub fn normalizations(ds: &Dataset, layout: FkdLayout) -> (Normalization, Normalization) {
+/// Normalization of the FKD (first calls, of `layout`, its outputs those of the residual over `prior`) and
+/// the IKD from the training windows.
+pub fn normalizations(ds: &Dataset, layout: FkdLayout, prior: Prior) -> (Normalization, Normalization) {
     let mut rows = Rows::default();
     for i in 0..ds.train_windows.len() {
         rows.push(&ds.train_window(i));
     }
-    let (fi_m, fi_s) = column_stats(&fkd_first_inputs(&rows, layout), layout.inputs());
-    let (fo_m, fo_s) = column_stats(&fkd_first_targets(&rows), FKD_OUT);
+    let inputs = fkd_first_inputs(&rows, layout);
+    let mut targets = fkd_first_targets(&rows);
+    let mut p = vec![0f32; FKD_OUT];
+    for (x, t) in inputs.chunks_exact(layout.inputs()).zip(targets.chunks_exact_mut(FKD_OUT)) {
+        p.fill(0.0);
+        prior.add(&x[features::CONTROLS], &mut p);
+        t.iter_mut().zip(&p).for_each(|(v, q)| *v -= q);
+    }
+    let (fi_m, fi_s) = column_stats(&inputs, layout.inputs());
+    let (fo_m, fo_s) = column_stats(&targets, FKD_OUT);
     let (ii_m, ii_s) = column_stats(&rows.ikd_in, IKD_IN);
     let (io_m, io_s) = column_stats(&rows.ikd_out, IKD_OUT);
     (
-        Normalization { in_mean: fi_m, in_std: fi_s, out_mean: fo_m, out_std: fo_s },
-        Normalization { in_mean: ii_m, in_std: ii_s, out_mean: io_m, out_std: io_s },
+        Normalization { in_mean: fi_m, in_std: fi_s, out_mean: fo_m, out_std: fo_s, prior },
+        Normalization { in_mean: ii_m, in_std: ii_s, out_mean: io_m, out_std: io_s, prior: Prior::None },
     )
 }
 
@@ -949,7 +978,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         )));
     }
     let t_start = Instant::now();
-    let (fkd_norm, ikd_norm) = normalizations(ds, cfg.fkd_layout);
+    let (fkd_norm, ikd_norm) = normalizations(ds, cfg.fkd_layout, cfg.prior);
     let dev = Device::Cpu;
     let val = ValSet::new(ds, 1024);
 
@@ -1156,6 +1185,7 @@ mod tests {
             in_std: v(n_in, 0.5, 2.0),
             out_mean: v(n_out, -1.0, 1.0),
             out_std: v(n_out, 0.1, 1.0),
+            prior: Prior::None,
         }
     }
 
@@ -1323,6 +1353,7 @@ mod tests {
             batch: 64,
             seed: 5,
             fkd_layout: FkdLayout::V1,
+            prior: Prior::None,
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
@@ -1385,6 +1416,7 @@ mod tests {
             batch: 64,
             seed: 3,
             fkd_layout: FkdLayout::V1,
+            prior: Prior::None,
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
@@ -1463,8 +1495,10 @@ mod tests {
     fn the_native_step_has_candles_loss_and_gradients() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(17);
         let rows = random_rows(&mut rng, 37);
-        for layout in [FkdLayout::V1, FkdLayout::V2] {
-            let norm = random_norm(&mut rng, layout.inputs(), FKD_OUT);
+        for (layout, prior) in
+            [(FkdLayout::V1, Prior::None), (FkdLayout::V2, Prior::None), (FkdLayout::V2, Prior::Unicycle)]
+        {
+            let norm = Normalization { prior, ..random_norm(&mut rng, layout.inputs(), FKD_OUT) };
             let net = random_net(&mut rng, norm, 48, 3, 0.9);
             let inv: Vec<f32> = fkd_loss_scale(&net.norm).iter().map(|v| 1.0 / v).collect();
             let loss = Loss { kind: Kind::Fkd, inv_scale: row(&inv, &Device::Cpu).unwrap() };
@@ -1510,6 +1544,71 @@ mod tests {
             }
         }
         assert!(moved > 1e-4, "the steps moved the weights by {moved} at most");
+    }
+
+    /// A car that is exactly the unicycle of [`features::unicycle_prior`]: each control driven for τ from the
+    /// state before it (midpoint heading), the state's twist the control's.
+    fn unicycle_system(steps: usize, seed: u64) -> Trajectory {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let tau = 0.05;
+        let mut s = State::default();
+        let (mut states, mut controls) = (Vec::new(), Vec::new());
+        for k in 0..steps {
+            if k % 7 == 0 {
+                let c = Control { v: rng.random_range(0.0..3.0), omega: rng.random_range(-1.5..1.5) };
+                controls.push(c);
+            } else {
+                controls.push(controls[k - 1]);
+            }
+            states.push(s);
+            let c: Control = controls[k];
+            let mid = s.theta + 0.5 * c.omega * tau;
+            s = State {
+                x: s.x + c.v * tau * mid.cos(),
+                y: s.y + c.v * tau * mid.sin(),
+                theta: s.theta + c.omega * tau,
+                vx: c.v,
+                vy: 0.0,
+                omega: c.omega,
+            };
+        }
+        Trajectory { source: format!("unicycle{seed}"), t0_ns: 0, states, controls }
+    }
+
+    #[test]
+    fn with_the_unicycle_prior_the_network_learns_the_residual() {
+        let ts: Vec<Trajectory> = (0..3).map(|i| unicycle_system(300, 40 + i)).collect();
+        let ds = Dataset::from_trajectories(ts, vec![], DatasetConfig { stride: 3, ..Default::default() }).unwrap();
+        let (plain, _) = normalizations(&ds, FkdLayout::V1, Prior::None);
+        let (res, _) = normalizations(&ds, FkdLayout::V1, Prior::Unicycle);
+        assert_eq!((plain.prior, res.prior), (Prior::None, Prior::Unicycle));
+        // On a unicycle car the residual is zero but for f32 rounding; the plain targets spread.
+        for j in 0..FKD_OUT {
+            let d = j % STATE_DIM;
+            if d == 4 {
+                continue; // vy: 0 in both
+            }
+            assert!(plain.out_std[j] > 1e-3, "column {j}: plain std {}", plain.out_std[j]);
+            assert!(
+                res.out_mean[j].abs() < 1e-4 && (res.out_std[j] < 1e-4 || res.out_std[j] == 1.0),
+                "column {j}: residual mean {} std {}",
+                res.out_mean[j],
+                res.out_std[j]
+            );
+        }
+        // A fresh network predicts the residual's mean: with the prior it already drives this car.
+        let net = Trainable::new(FKD_IN, FKD_OUT, 16, 2, res, 1).unwrap();
+        let w = net.export().unwrap();
+        let win = ds.train_window(5);
+        let r = Rows::from_windows([&win]);
+        let mut x = fkd_first_inputs(&r, FkdLayout::V1);
+        let y = w.forward(&x);
+        for (g, t) in y.iter().zip(&fkd_first_targets(&r)) {
+            assert!((g - t).abs() < 1e-3, "{g} vs {t}");
+        }
+        // ... and the prior follows the commanded controls: other controls, another prediction.
+        x[features::CONTROLS.start] += 1.0;
+        assert!((w.forward(&x)[0] - y[0] - 0.05).abs() < 1e-4, "v + 1 moves the first state 5 cm");
     }
 
     #[test]

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use fkd_common::{Control, State};
-use fkd_learn::features::{self, FkdLayout, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
+use fkd_learn::features::{self, FkdLayout, Prior, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
 use fkd_learn::mlp::MlpWeights;
 use fkd_learn::model::{ForwardModel, ModelError, CHUNK, HISTORY};
 use fkd_learn::onnx_export::{self, proto, random_mlp, write_onnx};
@@ -133,6 +133,57 @@ fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
     assert!(so.contains(&format!("layout={FKD_LAYOUT}")) && so.contains("tau_s=0.05"), "{so}");
     assert!(so.contains("ir_version=8 opset=[('', 17)]"), "{so}");
     assert!(so.contains("41 rows match the reference"), "{so}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_model_with_the_unicycle_prior_computes_it_in_the_graph() {
+    need_ort();
+    let dir = temp_dir("prior");
+    let python = repo_root().join(".venv/bin/python3");
+    for layout in [FkdLayout::V1, FkdLayout::V2] {
+        let plain = random_mlp(&[layout.inputs(), 16, FKD_OUT], 12);
+        let w = MlpWeights { prior: Prior::Unicycle, ..plain.clone() };
+        let model = export(&dir, "prior.onnx", &w, &fkd_metadata_for(layout));
+        let mut m = OnnxFkd::load(&model).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let rows = random_rows(&mut rng, 41, layout.inputs());
+        let got = m.forward_rows(&rows).unwrap().to_vec();
+        for (x, y) in rows.chunks_exact(layout.inputs()).zip(got.chunks_exact(FKD_OUT)) {
+            let mut prior = [0f32; FKD_OUT];
+            features::unicycle_prior(&x[features::CONTROLS], &mut prior);
+            for ((g, e), (n, p)) in y.iter().zip(w.forward(x)).zip(plain.forward(x).into_iter().zip(prior)) {
+                assert!(close(*g as f64, e as f64, 1e-4), "{layout:?}: ort {g}, reference {e}");
+                assert!(
+                    close(e as f64, (n + p) as f64, 1e-5),
+                    "{layout:?}: the reference is the network plus the prior"
+                );
+            }
+        }
+        // The independent checker (full shape inference) and Python onnxruntime agree.
+        let rows2: Vec<Vec<f32>> = rows.chunks(layout.inputs()).map(<[f32]>::to_vec).collect();
+        let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
+        let io = dir.join("io.json");
+        std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
+        let out = Command::new(&python)
+            .arg(repo_root().join("learn/tests/onnx_check.py"))
+            .arg(&model)
+            .arg("--io")
+            .arg(&io)
+            .output()
+            .unwrap();
+        let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(
+            out.status.success() && so.contains("41 rows match the reference"),
+            "{layout:?}: onnx_check.py:\n{so}\n{se}"
+        );
+    }
+    // A prior on a network that is not an FKD is refused by name.
+    let e =
+        onnx_export::export_onnx(&MlpWeights { prior: Prior::Unicycle, ..random_mlp(&[IKD_IN, 8, IKD_OUT], 1) }, &[])
+            .unwrap_err()
+            .to_string();
+    assert!(e.contains("prior needs an FKD"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

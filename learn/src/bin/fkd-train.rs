@@ -4,7 +4,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
-use fkd_learn::features::FkdLayout;
+use fkd_learn::features::{FkdLayout, Prior};
 use fkd_learn::onnx_export::export_trained;
 use fkd_learn::train::{train, Backend, TrainConfig, TrainSummary};
 
@@ -61,6 +61,10 @@ struct Args {
     /// past controls).
     #[arg(long, value_name = "v1|v2", default_value = "v2")]
     layout: FkdLayout,
+    /// What the FKD adds to its network's output: unicycle = the states a unicycle reaches on the commanded
+    /// controls, so the network learns only the residual (docs/training.md "Priors"); none = the paper's.
+    #[arg(long, value_enum, default_value = "none")]
+    prior: Prior,
     /// Clip the global gradient norm to this before each Adam step (0: no clipping): the recurrent rollout is
     /// an RNN, and one runaway batch can otherwise wreck a training run.
     #[arg(long, default_value_t = 10.0)]
@@ -106,6 +110,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         batch: a.batch,
         seed: a.seed,
         fkd_layout: a.layout,
+        prior: a.prior,
         max_grad_norm: a.max_grad_norm,
         backend: a.backend,
         threads: a.threads,
