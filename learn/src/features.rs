@@ -116,7 +116,7 @@ impl Prior {
 /// The exported graph computes the same (`onnx_export`, CumSum over the steps).
 pub fn unicycle_prior(controls: &[f32], out: &mut [f32]) {
     assert!(controls.len() == CHUNK * CONTROL_DIM && out.len() == FKD_OUT, "unicycle_prior: bad sizes");
-    const TAU: f32 = 0.05;
+    const TAU: f32 = crate::onnx_model::TAU_S as f32;
     let (mut x, mut y, mut th) = (0f32, 0f32, 0f32);
     for i in 0..CHUNK {
         let (v, w) = (controls[2 * i], controls[2 * i + 1]);

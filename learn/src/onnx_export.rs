@@ -208,23 +208,16 @@ use proto::tensor_shape_proto::{dimension, Dimension};
 use proto::*;
 
 fn tensor(name: &str, dims: &[usize], values: &[f32]) -> TensorProto {
-    debug_assert_eq!(dims.iter().product::<usize>(), values.len());
-    TensorProto {
-        dims: dims.iter().map(|&d| d as i64).collect(),
-        data_type: FLOAT,
-        name: name.into(),
-        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-    }
+    raw_tensor(name, dims, FLOAT, values.len(), values.iter().flat_map(|v| v.to_le_bytes()).collect())
 }
 
 fn tensor_i64(name: &str, dims: &[usize], values: &[i64]) -> TensorProto {
-    debug_assert_eq!(dims.iter().product::<usize>(), values.len());
-    TensorProto {
-        dims: dims.iter().map(|&d| d as i64).collect(),
-        data_type: INT64,
-        name: name.into(),
-        raw_data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
-    }
+    raw_tensor(name, dims, INT64, values.len(), values.iter().flat_map(|v| v.to_le_bytes()).collect())
+}
+
+fn raw_tensor(name: &str, dims: &[usize], data_type: i32, n: usize, raw_data: Vec<u8>) -> TensorProto {
+    debug_assert_eq!(dims.iter().product::<usize>(), n);
+    TensorProto { dims: dims.iter().map(|&d| d as i64).collect(), data_type, name: name.into(), raw_data }
 }
 
 /// The nodes and constants of [`Prior::Unicycle`] over the graph's input: `prior.states` `[batch, 60]`, the
@@ -240,7 +233,7 @@ fn unicycle_nodes(init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>) -> &'
         tensor_i64("prior.cumsum_axis", &[], &[1]),
         tensor_i64("prior.axis2", &[1], &[2]),
         tensor_i64("prior.shape", &[2], &[-1, crate::features::FKD_OUT as i64]),
-        tensor("prior.tau", &[1], &[0.05]),
+        tensor("prior.tau", &[1], &[crate::onnx_model::TAU_S as f32]),
         tensor("prior.half", &[1], &[0.5]),
         tensor("prior.zero", &[1], &[0.0]),
     ]);
