@@ -101,6 +101,24 @@ fn ort_matches_the_reference_forward_pass_batches_1_and_41() {
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
+/// Runs `learn/tests/onnx_check.py` on `model` with `rows` (`w.inputs()` wide) and `w`'s reference outputs:
+/// (success, stdout, stderr).
+fn onnx_check(dir: &Path, model: &Path, w: &MlpWeights, rows: &[f32]) -> (bool, String, String) {
+    let rows2: Vec<Vec<f32>> = rows.chunks(w.inputs()).map(<[f32]>::to_vec).collect();
+    let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
+    let io = dir.join("io.json");
+    std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
+    let out = Command::new(repo_root().join(".venv/bin/python3"))
+        .arg(repo_root().join("learn/tests/onnx_check.py"))
+        .arg(model)
+        .arg("--io")
+        .arg(&io)
+        .output()
+        .unwrap();
+    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    (out.status.success(), so.into_owned(), se.into_owned())
+}
+
 #[test]
 fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
     let python = repo_root().join(".venv/bin/python3");
@@ -115,20 +133,9 @@ fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
     let model = export(&dir, "fkd.onnx", &w, &fkd_metadata());
     let mut rng = rand::rngs::StdRng::seed_from_u64(2);
     let rows = random_rows(&mut rng, 41, FKD_IN);
-    let rows2: Vec<Vec<f32>> = rows.chunks(FKD_IN).map(<[f32]>::to_vec).collect();
-    let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
-    let io = dir.join("io.json");
-    std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
-    let out = Command::new(&python)
-        .arg(repo_root().join("learn/tests/onnx_check.py"))
-        .arg(&model)
-        .arg("--io")
-        .arg(&io)
-        .output()
-        .unwrap();
-    let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    let (ok, so, se) = onnx_check(&dir, &model, &w, &rows);
     println!("{so}{se}");
-    assert!(out.status.success(), "onnx_check.py failed:\n{so}\n{se}");
+    assert!(ok, "onnx_check.py failed:\n{so}\n{se}");
     assert!(so.contains("input: ['batch', 80]") && so.contains("output: ['batch', 60]"), "{so}");
     assert!(so.contains(&format!("layout={FKD_LAYOUT}")) && so.contains("tau_s=0.05"), "{so}");
     assert!(so.contains("ir_version=8 opset=[('', 17)]"), "{so}");
@@ -140,7 +147,6 @@ fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
 fn a_model_with_the_unicycle_prior_computes_it_in_the_graph() {
     need_ort();
     let dir = temp_dir("prior");
-    let python = repo_root().join(".venv/bin/python3");
     for layout in [FkdLayout::V1, FkdLayout::V2] {
         let plain = random_mlp(&[layout.inputs(), 16, FKD_OUT], 12);
         let w = MlpWeights { prior: Prior::Unicycle, ..plain.clone() };
@@ -161,22 +167,8 @@ fn a_model_with_the_unicycle_prior_computes_it_in_the_graph() {
             }
         }
         // The independent checker (full shape inference) and Python onnxruntime agree.
-        let rows2: Vec<Vec<f32>> = rows.chunks(layout.inputs()).map(<[f32]>::to_vec).collect();
-        let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
-        let io = dir.join("io.json");
-        std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
-        let out = Command::new(&python)
-            .arg(repo_root().join("learn/tests/onnx_check.py"))
-            .arg(&model)
-            .arg("--io")
-            .arg(&io)
-            .output()
-            .unwrap();
-        let (so, se) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
-        assert!(
-            out.status.success() && so.contains("41 rows match the reference"),
-            "{layout:?}: onnx_check.py:\n{so}\n{se}"
-        );
+        let (ok, so, se) = onnx_check(&dir, &model, &w, &rows);
+        assert!(ok && so.contains("41 rows match the reference"), "{layout:?}: onnx_check.py:\n{so}\n{se}");
     }
     // A prior on a network that is not an FKD is refused by name.
     let e =
