@@ -90,13 +90,15 @@ fn repo_root() -> PathBuf {
 fn exported_models_match_candle_on_the_validation_windows(rec: &Path, dir: &Path) {
     let python = repo_root().join(".venv/bin/python3");
     assert!(python.is_file(), "this test needs {} with `onnx`: run scripts/setup", python.display());
-    // fkd-train's default FKD layout is v2 (with the past controls).
+    // fkd-train's default FKD: layout v2 (with the past controls) and the unicycle prior (in the graph, so
+    // ort below computes it as candle does).
     for (m, layout) in [("fkd.onnx", "optim-fkd/fkd-v2"), ("ikd.onnx", "optim-fkd/ikd-v1")] {
         let o =
             Command::new(&python).arg(repo_root().join("learn/tests/onnx_check.py")).arg(dir.join(m)).output().unwrap();
         let so = String::from_utf8_lossy(&o.stdout);
         assert!(o.status.success(), "onnx checker on {m}: {so}{}", stderr(&o));
         assert!(so.contains(&format!("layout={layout}")) && so.contains("training_seconds="), "{so}");
+        assert_eq!(so.contains("prior=unicycle"), m == "fkd.onnx", "{m}: {so}");
     }
 
     let weights =

@@ -62,8 +62,9 @@ struct Args {
     #[arg(long, value_name = "v1|v2", default_value = "v2")]
     layout: FkdLayout,
     /// What the FKD adds to its network's output: unicycle = the states a unicycle reaches on the commanded
-    /// controls, so the network learns only the residual (docs/training.md "Priors"); none = the paper's.
-    #[arg(long, value_enum, default_value = "none")]
+    /// controls, so the network learns only the residual (docs/training.md "Priors": half the error at
+    /// 1.5 m/s); none = the paper's (the network's output is the prediction).
+    #[arg(long, value_enum, default_value = "unicycle")]
     prior: Prior,
     /// Clip the global gradient norm to this before each Adam step (0: no clipping): the recurrent rollout is
     /// an RNN, and one runaway batch can otherwise wreck a training run.
