@@ -15,8 +15,7 @@
 //! **IKD.** One call, loss the mean of `((y - target) · inv_scale)²`.
 
 use crate::dataset::CHUNKS;
-use crate::features::Prior;
-use crate::features::{FKD_OUT, IKD_IN, IKD_OUT};
+use crate::features::{Prior, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::{Dense, MlpWeights};
 use crate::model::{CHUNK, CONTROL_DIM, HISTORY, STATE_DIM};
 use crate::train::{Normalization, Rows};
