@@ -248,8 +248,9 @@ struct Io {
     output: Vec<f32>,
 }
 
-/// Up to this many batch sizes keep their tensors (an optimizer alternates a few: Jacobian, line search).
-const IO_CACHE: usize = 4;
+/// Up to this many batch sizes keep their tensors (an optimizer alternates a few: the Jacobian's calls, which
+/// run fewer rows in the chunks its columns share with candidate 0 ([`Recurrence`]), and the line search).
+const IO_CACHE: usize = 8;
 
 /// A loaded, checked session and its buffers.
 struct Runner {
@@ -468,18 +469,48 @@ impl Runner {
 /// each one batch of every candidate; the first call sees the given history (and past controls), each later
 /// call the 10 states the previous call predicted (and the 10 controls it was given); the controls of the last
 /// chunk are padded with the last control.
+///
+/// A candidate whose inputs to a chunk equal candidate 0's (the same history and past controls, the same
+/// controls over that chunk and every chunk before) gets candidate 0's prediction without a row of its own:
+/// the columns of a forward-difference Jacobian perturb one control each, so in the chunks before that
+/// control they are candidate 0 (with 2 committed + 18 free steps the first call runs 17 rows, not 37). The
+/// states are the same as with every row run, since the row would be the same row.
 struct Recurrence {
     layout: FkdLayout,
     hist: Vec<[State; HISTORY]>,
     past: Vec<[Control; HISTORY]>,
     origins: Vec<State>,
+    /// Candidate `b` has had candidate 0's inputs in every chunk so far.
+    same_as_first: Vec<bool>,
+    /// The row of candidate `b` in this chunk's call (candidate 0's row where it shares it).
+    slot: Vec<usize>,
+    /// Rows this chunk's call runs (the distinct ones, padded: [`padded_rows`]).
+    rows: usize,
 }
 
 const _: () = assert!(HISTORY == CHUNK, "the recurrence feeds one chunk of predictions back as the next history");
 
+/// The batch a call with `distinct` rows runs, out of `batch` candidates: above 4 rows, a multiple of 4 (at most
+/// `batch`), so that the few batch sizes the runner keeps tensors for ([`IO_CACHE`]) cover a solver's calls.
+fn padded_rows(distinct: usize, batch: usize) -> usize {
+    if distinct <= 4 {
+        distinct
+    } else {
+        distinct.next_multiple_of(4).min(batch)
+    }
+}
+
 impl Recurrence {
     fn new(layout: FkdLayout) -> Self {
-        Recurrence { layout, hist: Vec::new(), past: Vec::new(), origins: Vec::new() }
+        Recurrence {
+            layout,
+            hist: Vec::new(),
+            past: Vec::new(),
+            origins: Vec::new(),
+            same_as_first: Vec::new(),
+            slot: Vec::new(),
+            rows: 0,
+        }
     }
 
     fn start(&mut self, histories: &[[State; HISTORY]], past: &[[Control; HISTORY]], batch: usize) {
@@ -489,23 +520,66 @@ impl Recurrence {
         self.past.extend((0..batch).map(|b| *past_of(past, b)));
         self.origins.clear();
         self.origins.resize(batch, State::default());
+        self.same_as_first.clear();
+        let (h0, p0) = (self.hist[0], self.past[0]);
+        self.same_as_first.extend((0..batch).map(|b| b > 0 && self.hist[b] == h0 && self.past[b] == p0));
+        self.slot.clear();
+        self.slot.resize(batch, 0);
     }
 
-    /// The input rows of chunk `k`; chunk `k`'s controls become the next chunk's past controls.
+    /// Chunk `k`'s controls of candidate `b` (the last control repeated past `n`).
+    fn chunk(controls: &[Control], n: usize, k: usize, b: usize) -> [Control; CHUNK] {
+        let mine = &controls[b * n..(b + 1) * n];
+        std::array::from_fn(|i| mine[(k * CHUNK + i).min(n - 1)])
+    }
+
+    /// Decides which candidates chunk `k` runs a row for; returns the rows of the call.
+    fn plan(&mut self, controls: &[Control], n: usize, k: usize) -> usize {
+        let first = Self::chunk(controls, n, k, 0);
+        let mut distinct = 1;
+        for b in 1..self.slot.len() {
+            if self.same_as_first[b] && Self::chunk(controls, n, k, b) == first {
+                self.slot[b] = 0;
+            } else {
+                self.same_as_first[b] = false;
+                self.slot[b] = distinct;
+                distinct += 1;
+            }
+        }
+        self.rows = padded_rows(distinct, self.slot.len());
+        self.rows
+    }
+
+    /// The input rows of chunk `k` (after [`Recurrence::plan`]); chunk `k`'s controls become the next chunk's
+    /// past controls.
     fn fill(&mut self, controls: &[Control], n: usize, k: usize, rows: &mut [f32]) {
-        for (b, row) in rows.chunks_exact_mut(self.layout.inputs()).enumerate() {
-            let mine = &controls[b * n..(b + 1) * n];
-            let chunk: [Control; CHUNK] = std::array::from_fn(|i| mine[(k * CHUNK + i).min(n - 1)]);
-            self.origins[b] = features::fkd_input(&self.hist[b], &self.past[b], &chunk, row);
+        let w = self.layout.inputs();
+        for b in 0..self.slot.len() {
+            let chunk = Self::chunk(controls, n, k, b);
+            if b == 0 || self.slot[b] != 0 {
+                let row = &mut rows[self.slot[b] * w..(self.slot[b] + 1) * w];
+                self.origins[b] = features::fkd_input(&self.hist[b], &self.past[b], &chunk, row);
+            } else {
+                self.origins[b] = self.origins[0];
+            }
             self.past[b] = chunk;
+        }
+        let used = self.slot.iter().max().map_or(1, |m| m + 1);
+        for pad in used..self.rows {
+            rows.copy_within(0..w, pad * w);
         }
     }
 
     /// Chunk `k`'s output rows into `out` (world frame), checked finite; they become the next history.
     fn take(&mut self, rows: &[f32], n: usize, k: usize, out: &mut [State]) -> Result<(), ModelError> {
-        for (b, row) in rows.chunks_exact(FKD_OUT).enumerate() {
+        for b in 0..self.slot.len() {
+            let row = &rows[self.slot[b] * FKD_OUT..(self.slot[b] + 1) * FKD_OUT];
             let mut states = [State::default(); CHUNK];
-            features::fkd_output(&self.origins[b], row, &mut states);
+            if b > 0 && self.slot[b] == 0 {
+                states = self.hist[0];
+            } else {
+                features::fkd_output(&self.origins[b], row, &mut states);
+            }
             for (i, s) in states.iter().enumerate() {
                 let step = k * CHUNK + i;
                 if step >= n {
@@ -590,7 +664,8 @@ impl ForwardModel for OnnxFkd {
         self.rec.start(histories, past, batch);
         for k in 0..n.div_ceil(CHUNK) {
             let rec = &mut self.rec;
-            let rows = self.runner.run(batch, |inp| rec.fill(controls, n, k, inp))?;
+            let rows = rec.plan(controls, n, k);
+            let rows = self.runner.run(rows, |inp| rec.fill(controls, n, k, inp))?;
             self.rec.take(rows, n, k, out)?;
         }
         Ok(())
@@ -647,9 +722,10 @@ impl ForwardModel for MlpFkd {
         let batch = check_rollout_shapes(histories, past, controls, n, out)?;
         self.rec.start(histories, past, batch);
         let width = self.rec.layout.inputs();
-        self.input.resize(batch * width, 0.0);
-        self.output.resize(batch * FKD_OUT, 0.0);
         for k in 0..n.div_ceil(CHUNK) {
+            let rows = self.rec.plan(controls, n, k);
+            self.input.resize(rows * width, 0.0);
+            self.output.resize(rows * FKD_OUT, 0.0);
             self.rec.fill(controls, n, k, &mut self.input);
             for (x, y) in self.input.chunks_exact(width).zip(self.output.chunks_exact_mut(FKD_OUT)) {
                 y.copy_from_slice(&self.weights.forward(x));
@@ -707,6 +783,37 @@ impl OnnxIkd {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_chunk_runs_rows_only_for_the_candidates_that_differ_from_the_first() {
+        let w = crate::onnx_export::random_mlp(&[FkdLayout::V1.inputs(), 8, FKD_OUT], 3);
+        let mut m = MlpFkd::new(w, 0.05).unwrap();
+        let n = 20;
+        let base: Vec<Control> = (0..n).map(|i| Control { v: 1.0 + 0.05 * i as f64, omega: 0.1 }).collect();
+        // Candidate 0 and one changed control at each step: 21 candidates.
+        let mut controls = base.clone();
+        for i in 0..n {
+            let mut c = base.clone();
+            c[i].v += 0.01;
+            controls.extend(c);
+        }
+        let h = [[State { vx: 1.0, ..State::default() }; HISTORY]];
+        let p = [[Control::default(); HISTORY]];
+        let mut out = vec![State::default(); controls.len()];
+        m.rollout(&h, &p, &controls, n, &mut out).unwrap();
+        // The last chunk: every candidate differs (each changed control is in it or before it).
+        assert_eq!(m.rec.rows, 21);
+        m.rec.start(&h, &p, 21);
+        assert_eq!(m.rec.plan(&controls, n, 0), padded_rows(11, 21), "chunk 0: candidate 0 and steps 0..9");
+        assert_eq!(padded_rows(11, 21), 12);
+        // Different histories share nothing.
+        let hs: Vec<[State; HISTORY]> =
+            (0..21).map(|b| [State { vx: 1.0 + b as f64 * 1e-3, ..State::default() }; HISTORY]).collect();
+        m.rollout(&hs, &p, &controls, n, &mut out).unwrap();
+        m.rec.start(&hs, &p, 21);
+        assert_eq!(m.rec.plan(&controls, n, 0), 21);
+        assert_eq!((padded_rows(3, 41), padded_rows(17, 37), padded_rows(37, 37)), (3, 20, 37));
+    }
 
     fn temp(name: &str) -> PathBuf {
         let d = std::env::temp_dir().join(format!("fkd-onnx-unit-{}-{name}", std::process::id()));

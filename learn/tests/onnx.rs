@@ -288,6 +288,54 @@ fn assert_states_close(got: &[State], want: &[State], what: &str) {
     }
 }
 
+/// A forward-difference Jacobian's batch: candidate 0 and copies of it with one control changed each. The
+/// chunks a copy shares with candidate 0 run no row of their own; every candidate's states must still be its
+/// own rollout's.
+#[test]
+fn candidates_sharing_candidate_0s_first_chunks_get_their_own_rollouts() {
+    need_ort();
+    let dir = temp_dir("shared-chunks");
+    for layout in [FkdLayout::V1, FkdLayout::V2] {
+        let w = random_mlp(&[layout.inputs(), 32, 32, FKD_OUT], 12);
+        let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata_for(layout))).unwrap();
+        let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let n = 25;
+        let history = random_history(&mut rng);
+        let past: [Control; HISTORY] =
+            std::array::from_fn(|_| Control { v: rng.random_range(0.0..3.0), omega: rng.random_range(-1.0..1.0) });
+        let base: Vec<Control> =
+            (0..n).map(|_| Control { v: rng.random_range(0.0..4.0), omega: rng.random_range(-2.0..2.0) }).collect();
+        // Candidate 0, one changed control at every step, and candidate 0 again (shares every chunk).
+        let mut controls = base.clone();
+        for i in 0..n {
+            let mut c = base.clone();
+            c[i].omega += 0.3;
+            controls.extend(c);
+        }
+        controls.extend(base.iter().copied());
+        let batch = controls.len() / n;
+        let mut out = vec![State::default(); batch * n];
+        let mut ref_out = out.clone();
+        m.rollout(&[history], &[past], &controls, n, &mut out).unwrap();
+        reference.rollout(&[history], &[past], &controls, n, &mut ref_out).unwrap();
+        for b in 0..batch {
+            let want = rollout_by_hand(&w, &history, &past, &controls[b * n..(b + 1) * n]);
+            let what = format!("{layout:?}: candidate {b} of {batch}");
+            assert_states_close(&out[b * n..(b + 1) * n], &want, &what);
+            assert_states_close(&ref_out[b * n..(b + 1) * n], &want, &format!("{what} (MlpFkd)"));
+            // A control changed at step i leaves the chunks before its own as candidate 0's, and changes its own.
+            if (1..=n).contains(&b) {
+                let (start, end) = ((b - 1) / CHUNK * CHUNK, ((b - 1) / CHUNK * CHUNK + CHUNK).min(n));
+                assert!(out[b * n..b * n + start] == out[..start], "{what}: the chunks before step {}", b - 1);
+                assert!(out[b * n + start..b * n + end] != out[start..end], "{what}: its own chunk must differ");
+            }
+        }
+        assert!(out[(batch - 1) * n..] == out[..n], "{layout:?}: a copy of candidate 0 gets its states");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
 #[test]
 fn rollout_of_25_steps_batch_3_matches_the_chunks_by_hand() {
     need_ort();

@@ -29,7 +29,8 @@ use fkd_common::{Control, State};
 use fkd_learn::model::ForwardModel;
 use fkd_learn::onnx_model::OnnxFkd;
 use fkd_optimizer::replay::{
-    bicycle, connect_times, follow_times, full_connect_search, record, record_u_turn, rollout41_times, Replay, SPEED,
+    bicycle, connect_times, distinct_candidates, follow_times, full_connect_search, jacobian_candidates, record,
+    record_u_turn, rollout41_times, Replay, SPEED,
 };
 use fkd_optimizer::{OptimizerConfig, SolverMethod, HISTORY};
 
@@ -127,12 +128,15 @@ fn main() {
     if fkd_path.is_some() {
         let m = load();
         println!("FKD model {} (ONNX Runtime {})", m.path().display(), m.library().display());
-        let r41 = rollout41_times(&mut load(), &hists[hists.len() / 2], 200).p(0.5);
+        let h = &hists[hists.len() / 2];
+        let r41 = rollout41_times(&mut load(), h, &distinct_candidates(), 200).p(0.5);
+        let j41 = rollout41_times(&mut load(), h, &jacobian_candidates(), 200).p(0.5);
         let gn = timing_report("FKD (ort, 1 thread)", &mut Replay::new(Box::new(m), &path, &cfg, &hists), cycles);
         let am = timing_report("FKD, argmin", &mut Replay::new(Box::new(load()), &path, &argmin, &hists), cycles);
         println!(
-            "FKD one batch-41 rollout of 1 s: p50 {r41:.3} ms; cycle p50 = {:.1} rollouts (argmin {:.1}); argmin / own \
-             {:.2}x",
+            "FKD one batch-41 rollout of 1 s: p50 {r41:.3} ms (a Jacobian's batch of 41, chunks shared: {j41:.3} ms, \
+             {:.2}x); cycle p50 = {:.1} rollouts (argmin {:.1}); argmin / own {:.2}x",
+            r41 / j41,
             gn / r41,
             am / r41,
             am / gn
@@ -161,9 +165,10 @@ fn main() {
         g.finish();
     }
     {
-        // The Jacobian's batch alone: 41 candidates × 20 steps in one rollout call.
+        // The Jacobian's batch alone: 41 candidates × 20 steps in one rollout call (candidates that share no
+        // chunk: every row runs).
         let mut g = c.benchmark_group("rollout_41x1s");
-        let controls = vec![Control { v: 2.0, omega: 0.5 }; 41 * 20];
+        let controls = distinct_candidates();
         let mut out = vec![State::default(); 41 * 20];
         let h = [hists[hists.len() / 2]];
         let mut m = bicycle(&cfg);

@@ -8,8 +8,10 @@
 //! - Optimal connectivity: the U-turn (0, 0, π/2) → [`GOAL`] at rest, one history per replan every
 //!   [`CONNECT_EVERY`] periods, recorded from the plant driven by the bicycle connector ([`record_u_turn`]);
 //!   [`connect_times`] replays them (the first plan of each run is the cold start).
-//! - [`rollout41_times`]: one batched rollout of 41 candidates × 1 s (20 steps), the cost of one
-//!   Gauss-Newton Jacobian of the 20-control problem (2n + 1 candidates).
+//! - [`rollout41_times`]: one batched rollout of 41 candidates × 1 s (20 steps): of
+//!   [`distinct_candidates`], the floor the model sets for one Gauss-Newton Jacobian of the 20-control problem
+//!   (2n + 1 candidates); of [`jacobian_candidates`], what such a Jacobian costs with the chunks its columns
+//!   share with candidate 0 not run.
 //!
 //! Nothing here reads a clock other than `Instant` around the timed call, and nothing allocates inside a timed
 //! section except what the planner itself allocates (the sample vectors are reserved before).
@@ -224,17 +226,46 @@ pub fn connect_times(
     (Timings::new(t, iters, n), Timings::new(cold, 0, nc))
 }
 
-/// The Jacobian's batch alone: one rollout of 41 candidates × 20 steps from `hist`, `reps` times (after 5
-/// untimed ones).
-pub fn rollout41_times(m: &mut dyn ForwardModel, hist: &[State; HISTORY], reps: usize) -> Timings {
-    let controls = vec![Control { v: 2.0, omega: 0.5 }; 41 * 20];
+/// 41 candidates × 20 steps that share no chunk (candidate `b` turns at its own rate at every step): a batch
+/// whose every row the model must run.
+pub fn distinct_candidates() -> Vec<Control> {
+    (0..41 * 20).map(|i| Control { v: 2.0, omega: 0.5 + 0.01 * (i / 20) as f64 }).collect()
+}
+
+/// A forward-difference Jacobian's batch of 41 × 20 steps: candidate 0 and, for each step, a copy with that
+/// step's `v` and then its `omega` changed. A copy shares candidate 0's chunks before its step, and the FKD
+/// runs no rows for them (`fkd_learn::onnx_model`), so this costs less than [`distinct_candidates`].
+pub fn jacobian_candidates() -> Vec<Control> {
+    let base = Control { v: 2.0, omega: 0.5 };
+    let mut c = vec![base; 41 * 20];
+    for j in 0..40 {
+        let x = &mut c[(j + 1) * 20 + j / 2];
+        if j % 2 == 0 {
+            x.v += 1e-3;
+        } else {
+            x.omega += 1e-3;
+        }
+    }
+    c
+}
+
+/// One rollout of the 41 candidates × 20 steps `controls` ([`distinct_candidates`]: the floor the model sets
+/// for one Jacobian of the 20-control problem; [`jacobian_candidates`]: what a Jacobian costs) from `hist`,
+/// `reps` times (after 5 untimed ones).
+pub fn rollout41_times(
+    m: &mut dyn ForwardModel,
+    hist: &[State; HISTORY],
+    controls: &[Control],
+    reps: usize,
+) -> Timings {
+    assert_eq!(controls.len(), 41 * 20, "41 candidates of 20 steps");
     let mut out = vec![State::default(); 41 * 20];
     let h = [*hist];
     let past = [[Control::default(); HISTORY]];
     let mut t = Vec::with_capacity(reps);
     for i in 0..reps + 5 {
         let s = Instant::now();
-        m.rollout(&h, &past, &controls, 20, &mut out).expect("rollout");
+        m.rollout(&h, &past, controls, 20, &mut out).expect("rollout");
         if i >= 5 {
             t.push(s.elapsed().as_secs_f64() * 1e3);
         }

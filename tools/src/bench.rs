@@ -82,6 +82,7 @@ pub const KEYS: &[&str] = &[
     "connect_full_search_p50_ms",
     "connect_full_search_p99_ms",
     "rollout41_p50_ms",
+    "jacobian41_p50_ms",
     "follow_p99_rollouts",
     "connect_p99_rollouts",
     "idle_cpu_percent",
@@ -707,6 +708,8 @@ struct Fkd {
     /// The same replans with the search before issue 11 (`replay::full_connect_search`): the baseline.
     connect_full: replay::Timings,
     rollout: replay::Timings,
+    /// A forward-difference Jacobian's batch of the same size (rows shared with candidate 0 are not run).
+    jacobian: replay::Timings,
 }
 
 struct Cycles {
@@ -731,8 +734,10 @@ fn cycles(o: &Options, path: &Path) -> Cycles {
         let full = replay::full_connect_search(&cfg);
         let (connect_full, _) = replay::connect_times(Box::new(load()?), &full, &u, runs);
         let mut m = load()?;
-        let rollout = replay::rollout41_times(&mut m, &hists[hists.len() / 2], if o.quick { 30 } else { 300 });
-        Ok(Fkd { follow, connect, cold, connect_full, rollout })
+        let (h, reps) = (&hists[hists.len() / 2], if o.quick { 30 } else { 300 });
+        let rollout = replay::rollout41_times(&mut m, h, &replay::distinct_candidates(), reps);
+        let jacobian = replay::rollout41_times(&mut m, h, &replay::jacobian_candidates(), reps);
+        Ok(Fkd { follow, connect, cold, connect_full, rollout, jacobian })
     })();
     Cycles { bicycle, fkd }
 }
@@ -859,6 +864,7 @@ pub fn run(o: &Options) -> Map<String, Value> {
     put("connect_full_search_p50_ms", f.map(|f| f.connect_full.p(0.5)));
     put("connect_full_search_p99_ms", f.map(|f| f.connect_full.p(0.99)));
     put("rollout41_p50_ms", f.map(|f| f.rollout.p(0.5)));
+    put("jacobian41_p50_ms", f.map(|f| f.jacobian.p(0.5)));
     put("follow_p99_rollouts", f.map(|f| f.follow.p(0.99) / f.rollout.p(0.5)));
     put("connect_p99_rollouts", f.map(|f| f.connect.p(0.99) / f.rollout.p(0.5)));
     out.insert("cycles_cpu".into(), cpu.map_or(Value::Null, Value::from));
