@@ -288,6 +288,15 @@ fn assert_states_close(got: &[State], want: &[State], what: &str) {
     }
 }
 
+/// A small random FKD of `layout` exported into `dir`: its weights, the file through ONNX Runtime, and the
+/// reference forward pass.
+fn small_fkd(dir: &Path, layout: FkdLayout, seed: u64) -> (MlpWeights, OnnxFkd, MlpFkd) {
+    let w = random_mlp(&[layout.inputs(), 32, 32, FKD_OUT], seed);
+    let m = OnnxFkd::load(export(dir, "fkd.onnx", &w, &fkd_metadata_for(layout))).unwrap();
+    let reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
+    (w, m, reference)
+}
+
 /// A forward-difference Jacobian's batch: candidate 0 and copies of it with one control changed each. The
 /// chunks a copy shares with candidate 0 run no row of their own; every candidate's states must still be its
 /// own rollout's.
@@ -296,9 +305,7 @@ fn candidates_sharing_candidate_0s_first_chunks_get_their_own_rollouts() {
     need_ort();
     let dir = temp_dir("shared-chunks");
     for layout in [FkdLayout::V1, FkdLayout::V2] {
-        let w = random_mlp(&[layout.inputs(), 32, 32, FKD_OUT], 12);
-        let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata_for(layout))).unwrap();
-        let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
+        let (w, mut m, mut reference) = small_fkd(&dir, layout, 12);
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let n = 25;
         let history = random_history(&mut rng);
@@ -341,10 +348,8 @@ fn rollout_of_25_steps_batch_3_matches_the_chunks_by_hand() {
     need_ort();
     let dir = temp_dir("rollout");
     for layout in [FkdLayout::V1, FkdLayout::V2] {
-        let w = random_mlp(&[layout.inputs(), 32, 32, FKD_OUT], 11);
-        let mut m = OnnxFkd::load(export(&dir, "fkd.onnx", &w, &fkd_metadata_for(layout))).unwrap();
+        let (w, mut m, mut reference) = small_fkd(&dir, layout, 11);
         assert_eq!(m.layout(), layout);
-        let mut reference = MlpFkd::new(w.clone(), TAU_S).unwrap();
         let mut rng = rand::rngs::StdRng::seed_from_u64(4);
         let control = |rng: &mut rand::rngs::StdRng| Control {
             v: rng.random_range(0.0..4.0),
