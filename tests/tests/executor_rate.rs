@@ -29,7 +29,15 @@ fn with_nothing_publishing_the_executor_brakes_at_20_hz_and_stops_cleanly() {
             }
         }
     };
-    read_for(&mut frames, Duration::from_millis(4500));
+    // The steady window starts at the executor's first frame: its start-up (a debug binary on a busy machine
+    // took over 2 s in one CI run) is not what is measured.
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while frames.is_empty() && Instant::now() < deadline {
+        read_for(&mut frames, Duration::from_millis(50));
+    }
+    assert!(!frames.is_empty(), "no frame within 20 s of the start:\n{}", ex.stderr());
+    let first = frames[0].0;
+    read_for(&mut frames, Duration::from_millis(3500));
     assert!(ex.alive(), "executor died:\n{}", ex.stderr());
     let before_stop = frames.len();
     ex.signal(libc::SIGTERM);
@@ -51,7 +59,7 @@ fn with_nothing_publishing_the_executor_brakes_at_20_hz_and_stops_cleanly() {
     // Rate of brake frames in the steady window (after start-up, before the stop).
     let brakes: Vec<f64> = frames[..before_stop]
         .iter()
-        .filter(|(t, p)| *t > 1.0 && matches!(p, Packet::SetCurrentBrakeMa(_)))
+        .filter(|(t, p)| *t > first + 0.5 && matches!(p, Packet::SetCurrentBrakeMa(_)))
         .map(|(t, _)| *t)
         .collect();
     assert!(brakes.len() > 50, "only {} brake frames", brakes.len());
