@@ -484,7 +484,8 @@ struct Recurrence {
     same_as_first: Vec<bool>,
     /// The row of candidate `b` in this chunk's call (candidate 0's row where it shares it).
     slot: Vec<usize>,
-    /// Rows this chunk's call runs (the distinct ones, padded: [`padded_rows`]).
+    /// Distinct rows of this chunk's call, and the rows it runs (padded: [`padded_rows`]).
+    distinct: usize,
     rows: usize,
 }
 
@@ -509,6 +510,7 @@ impl Recurrence {
             origins: Vec::new(),
             same_as_first: Vec::new(),
             slot: Vec::new(),
+            distinct: 0,
             rows: 0,
         }
     }
@@ -546,6 +548,7 @@ impl Recurrence {
                 distinct += 1;
             }
         }
+        self.distinct = distinct;
         self.rows = padded_rows(distinct, self.slot.len());
         self.rows
     }
@@ -555,17 +558,18 @@ impl Recurrence {
     fn fill(&mut self, controls: &[Control], n: usize, k: usize, rows: &mut [f32]) {
         let w = self.layout.inputs();
         for b in 0..self.slot.len() {
-            let chunk = Self::chunk(controls, n, k, b);
             if b == 0 || self.slot[b] != 0 {
+                let chunk = Self::chunk(controls, n, k, b);
                 let row = &mut rows[self.slot[b] * w..(self.slot[b] + 1) * w];
                 self.origins[b] = features::fkd_input(&self.hist[b], &self.past[b], &chunk, row);
+                self.past[b] = chunk;
             } else {
+                // Candidate 0's inputs (`plan` checked): its origin, and its controls as the next past.
                 self.origins[b] = self.origins[0];
+                self.past[b] = self.past[0];
             }
-            self.past[b] = chunk;
         }
-        let used = self.slot.iter().max().map_or(1, |m| m + 1);
-        for pad in used..self.rows {
+        for pad in self.distinct..self.rows {
             rows.copy_within(0..w, pad * w);
         }
     }
