@@ -93,16 +93,24 @@ impl SimCar {
 }
 
 /// The simulator's true dynamics as a [`ForwardModel`].
+///
+/// **Shared prefixes.** A candidate whose origin ξ equals candidate 0's and whose first `j` controls equal
+/// candidate 0's (a forward-difference Jacobian's column changes one control) is in candidate 0's plant state
+/// after those `j` steps, hidden state included, so its rollout starts there from a copy of candidate 0's car
+/// instead of from ξ: the same states bit for bit (the plant is deterministic), about half the plant steps of
+/// a Jacobian.
 pub struct SimOracle {
     template: SimCar,
     car: SimCar,
+    /// Candidate 0's car before each of its steps (`prefix[i]`: after `i` steps).
+    prefix: Vec<SimCar>,
     tau_s: f64,
 }
 
 impl SimOracle {
     pub fn new(params: &SimParams, exec: ExecutorConfig, cal: Calibration, tau_s: f64) -> Self {
         let template = SimCar::new(params, exec, cal, tau_s);
-        Self { car: template.clone(), template, tau_s }
+        Self { car: template.clone(), prefix: Vec::new(), template, tau_s }
     }
 
     /// From `[sim]`, `[executor]` and `[calibration]` of `cfg`.
@@ -117,7 +125,7 @@ impl SimOracle {
         let e: ExecutorConfig = cfg.section("executor").map_err(|e| e.to_string())?;
         let c: Calibration = cfg.section("calibration").map_err(|e| e.to_string())?;
         let template = SimCar::new(&p, e, c, tau_s);
-        Ok(Self { car: template.clone(), template, tau_s })
+        Ok(Self { car: template.clone(), prefix: Vec::new(), template, tau_s })
     }
 }
 
@@ -139,11 +147,30 @@ impl ForwardModel for SimOracle {
         out: &mut [State],
     ) -> Result<(), ModelError> {
         let batch = check_rollout_shapes(histories, past, controls, n, out)?;
+        if self.prefix.len() < n {
+            self.prefix.resize(n, self.template.clone());
+        }
+        let xi0 = history_of(histories, 0)[HISTORY - 1];
         for b in 0..batch {
             let xi = history_of(histories, b)[HISTORY - 1];
-            self.car.clone_from(&self.template);
-            self.car.set_state(&xi);
-            for i in 0..n {
+            // Steps shared with candidate 0 (none for candidate 0 itself or another origin).
+            let shared =
+                if b == 0 || xi != xi0 { 0 } else { (0..n).find(|&i| controls[b * n + i] != controls[i]).unwrap_or(n) };
+            if shared == n {
+                out.copy_within(0..n, b * n);
+                continue;
+            }
+            out.copy_within(0..shared, b * n);
+            if shared > 0 {
+                self.car.clone_from(&self.prefix[shared]);
+            } else {
+                self.car.clone_from(&self.template);
+                self.car.set_state(&xi);
+            }
+            for i in shared..n {
+                if b == 0 {
+                    self.prefix[i].clone_from(&self.car);
+                }
                 self.car.step(controls[b * n + i]);
                 let s = self.car.state();
                 if !s.is_finite() {
@@ -223,5 +250,49 @@ mod tests {
         // The speed loop overshoots through zero (its integral), then settles at rest: the true plant's way.
         assert!(out[12].vx < 0.0 && out.iter().all(|s| s.vx > -0.5), "{:?}", out[12]);
         assert!(out[n - 1].vx.abs() < 0.01 && (0.4..1.0).contains(&out[n - 1].x), "{:?}", out[n - 1]);
+    }
+
+    #[test]
+    fn candidates_sharing_candidate_0s_first_controls_get_their_own_rollouts() {
+        // A batch shaped like a Jacobian at the friction limit: candidate 0, candidates that change one control
+        // at step 0 / 7 / 19, one equal to candidate 0, one from another origin with candidate 0's controls.
+        // Each equals its rollout alone, bit for bit (the shared prefix is a copy of candidate 0's car, hidden
+        // state included), and a changed control at step j leaves steps < j as candidate 0's.
+        let mut o = SimOracle::from_config(&ConfigFile::builtin(), 0.05).unwrap();
+        let n = 20;
+        let s0 = State { vx: 4.0, omega: 2.0, ..Default::default() };
+        let s1 = State { vy: 0.1, ..s0 };
+        let base: Vec<Control> = (0..n).map(|i| Control { v: 5.0, omega: 7.0 * (0.3 * i as f64).sin() }).collect();
+        let changed = |j: usize| {
+            let mut c = base.clone();
+            c[j].omega += 0.5;
+            c
+        };
+        let cands = [
+            (s0, base.clone()),
+            (s0, changed(0)),
+            (s0, changed(7)),
+            (s0, changed(19)),
+            (s0, base.clone()),
+            (s1, base.clone()),
+        ];
+        let hist: Vec<[State; HISTORY]> = cands.iter().map(|(s, _)| [*s; HISTORY]).collect();
+        let past = vec![[Control::default(); HISTORY]; cands.len()];
+        let controls: Vec<Control> = cands.iter().flat_map(|(_, c)| c.iter().copied()).collect();
+        let mut batch = vec![State::default(); cands.len() * n];
+        o.rollout(&hist, &past, &controls, n, &mut batch).unwrap();
+        for (b, (s, c)) in cands.iter().enumerate() {
+            let mut alone = vec![State::default(); n];
+            SimOracle::from_config(&ConfigFile::builtin(), 0.05)
+                .unwrap()
+                .rollout(&[[*s; HISTORY]], &past[..1], c, n, &mut alone)
+                .unwrap();
+            assert_eq!(&batch[b * n..(b + 1) * n], &alone[..], "candidate {b}");
+        }
+        let lateral = batch[..n].iter().map(|s| (s.vx * s.omega).abs()).fold(0.0, f64::max);
+        assert!(lateral > 8.0, "the run reaches the friction limit: {lateral} m/s²");
+        assert_eq!(&batch[2 * n..2 * n + 7], &batch[..7], "steps before the changed control are candidate 0's");
+        assert_ne!(batch[2 * n + 7], batch[7], "the changed control's step differs");
+        assert_ne!(batch[5 * n], batch[0], "another origin shares nothing");
     }
 }
