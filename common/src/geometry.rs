@@ -35,6 +35,10 @@ pub enum PathError {
 /// error, not an allocation of its length divided by the step.
 pub const MAX_PATH_POINTS: usize = 1_000_000;
 
+/// [`Path::project_near`] stops its Newton steps once the point is this close to the normal through the
+/// projection [m] (a finite-difference Jacobian's step moves a state by ~1e-6 m: far above it).
+const PROJECT_TOLERANCE_M: f64 = 1e-9;
+
 /// A path resampled at a fixed arc-length step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Path {
@@ -253,6 +257,10 @@ impl Path {
             let (dx, dy) = (x - px, y - py);
             let along = dx * cs + dy * sn;
             let lateral = -dx * sn + dy * cs;
+            if along.abs() < PROJECT_TOLERANCE_M {
+                // Converged (a good guess, as a rollout's next state gives): this point is the answer.
+                return Projected { progress: s, lateral, heading: h, kappa };
+            }
             // d(along)/ds = -(1 - kappa lateral): the offset moves with the curvature's centre.
             let d = (1.0 - kappa * lateral).max(0.2);
             s += (along / d).clamp(-max_step_m, max_step_m);

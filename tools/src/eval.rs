@@ -38,6 +38,8 @@ pub struct SolveStats {
     pub p99_ms: f64,
     pub max_ms: f64,
     pub mean_ms: f64,
+    /// Gauss-Newton iterations per successful solve, mean (0: a planner without iterations).
+    pub mean_iterations: f64,
 }
 
 impl SolveStats {
@@ -49,7 +51,7 @@ impl SolveStats {
         let mean_ms = v.iter().sum::<f64>() / v.len() as f64;
         let p50_ms = quantile(&mut v, 0.5);
         let p99_ms = quantile(&mut v, 0.99);
-        Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms }
+        Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms, mean_iterations: 0.0 }
     }
 }
 
@@ -83,6 +85,8 @@ impl RunOutcome {
         trace_hz: f64,
     ) {
         self.solve = SolveStats::of(solve_times_s);
+        let ok = stats.planner.solves - stats.planner.plan_errors;
+        self.solve.mean_iterations = if ok == 0 { 0.0 } else { stats.planner.iterations as f64 / ok as f64 };
         self.plan_errors = stats.planner.plan_errors;
         self.sim_seconds = stats.sim_seconds;
         if self.error.is_none() {

@@ -341,6 +341,8 @@ pub struct PlannerStats {
     pub charged_total_s: f64,
     /// Committed controls handed to the planner ([`Planner::commit`]), summed over the solves.
     pub committed_steps: u64,
+    /// Gauss-Newton iterations of the successful solves, summed.
+    pub iterations: u64,
 }
 
 /// Counts of a lockstep run.
@@ -512,6 +514,7 @@ impl PlannerDriver {
         match r {
             Ok(()) => {
                 self.seq += 1;
+                self.stats.iterations += u64::from(self.plan.iterations);
                 let origin = self.origin.expect("a history has an origin");
                 self.pending =
                     Some(Box::new(control_plan(&self.plan, self.seq, t_pub, &origin, t0, self.tau_ns, charged_ns)));
