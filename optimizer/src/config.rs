@@ -98,8 +98,10 @@ pub struct FollowConfig {
     pub w_reg: f64,
     /// Contouring: weight on the lateral distance to the path [1/m] (replaces w_position's x, y rows).
     pub w_contour: f64,
-    /// Contouring: weight on the progress short of the requested speed's [1/m] (the pull forward).
-    pub w_lag: f64,
+    /// Contouring: weight on the time behind the requested speed's schedule [1/s] (the pull forward): the
+    /// progress short of the reference divided by the requested speed, so the pull is the same at every speed
+    /// (a weight in metres that holds the line at 6 m/s left the car 10 % slow at 1 m/s: docs/experiments.md).
+    pub w_lag_time: f64,
     /// Contouring: weight on the predicted speed above the requested one [s/m] (replaces w_speed's row).
     pub w_overspeed: f64,
     /// The reference starts at the car's forward speed and speeds up to the requested one at this rate
@@ -296,7 +298,7 @@ impl OptimizerConfig {
             ("optimizer.follow.w_dkappa", f.w_dkappa),
             ("optimizer.follow.w_ddkappa", f.w_ddkappa),
             ("optimizer.follow.w_contour", f.w_contour),
-            ("optimizer.follow.w_lag", f.w_lag),
+            ("optimizer.follow.w_lag_time", f.w_lag_time),
             ("optimizer.follow.w_overspeed", f.w_overspeed),
             ("optimizer.follow.localizer_back_m", f.localizer_back_m),
             ("optimizer.connect.alpha", c.alpha),

@@ -27,11 +27,13 @@
 //! state's projection, so it keeps to its branch) and the x, y, heading and speed rows become
 //!
 //! ```text
-//! w_contour² eᵢ² + w_lag² (s*ᵢ − sᵢ)² + w_head² (θ_path(sᵢ) − θ̂ᵢ)² + w_over² max(0, v̂xᵢ − v*ᵢ)²
+//! w_contour² eᵢ² + w_lag_time² ((s*ᵢ − sᵢ) / v*ᵢ)² + w_head² (θ_path(sᵢ) − θ̂ᵢ)² + w_over² max(0, v̂xᵢ − v*ᵢ)²
 //! ```
 //!
-//! (eᵢ the lateral offset, sᵢ the projection's progress, s*ᵢ the time-indexed reference's): the path is
-//! the primary cost, progress short of the requested speed's a light pull forward, speed above it a cost.
+//! (eᵢ the lateral offset, sᵢ the projection's progress, s*ᵢ the time-indexed reference's, v*ᵢ the requested
+//! speed there, so the second row is the time the plan is behind the requested speed's schedule): the path is
+//! the primary cost, time behind the schedule a light pull forward (the same at every speed), speed above the
+//! requested one a cost.
 //! A plan slows for a corner when its model predicts that holding the line at speed costs more lateral
 //! error than the progress it gives up; nothing but the model's predictions says where the limit is. The
 //! curvature term then uses the path's curvature at each projection.
@@ -59,6 +61,10 @@ const ROWS: usize = 10;
 /// state's projection (6 m/s is 0.3 m a step at τ = 0.05 s).
 const CONTOUR_MAX_STEP_M: f64 = 0.5;
 
+/// Contouring: the progress short of the reference is charged as time at the requested speed, at least this
+/// [m/s] (an open path's end asks for 0).
+const LAG_MIN_SPEED: f64 = 0.5;
+
 /// One reference state: where the car should be after step `i`.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RefPoint {
@@ -67,6 +73,9 @@ pub struct RefPoint {
     /// Continuous (unwrapped consistently with the car's heading).
     pub theta: f64,
     pub v: f64,
+    /// The requested speed here before the start's ramp (the path's speed column or the requested speed; 0 at
+    /// an open path's end): contouring charges the progress short of the reference as time at this speed.
+    pub v_schedule: f64,
     /// Progress along the path in metres (laps included) and the path's curvature there.
     pub progress: f64,
     pub kappa: f64,
@@ -107,10 +116,11 @@ pub fn build_reference(
     let (_, _, mut h_prev, _) = path.at(s);
     let mut theta = theta_car + wrap_angle(h_prev - theta_car);
     for (i, r) in out.iter_mut().enumerate() {
-        let mut v = path_speed_at(path, s).unwrap_or(speed).min(ramp.cap(i, tau));
+        let mut v_schedule = path_speed_at(path, s).unwrap_or(speed);
         if !path.closed && s >= end {
-            v = 0.0;
+            v_schedule = 0.0;
         }
+        let v = v_schedule.min(ramp.cap(i, tau));
         s += v * tau;
         if !path.closed {
             s = s.min(end);
@@ -118,7 +128,7 @@ pub fn build_reference(
         let (x, y, h, kappa) = path.at(s);
         theta += wrap_angle(h - h_prev);
         h_prev = h;
-        *r = RefPoint { x, y, theta, v, progress: s, kappa };
+        *r = RefPoint { x, y, theta, v, v_schedule, progress: s, kappa };
     }
 }
 
@@ -173,7 +183,7 @@ impl Objective for FollowObjective<'_> {
                     let q = self.path.project_near(guess, s.x, s.y, CONTOUR_MAX_STEP_M);
                     (s_prev, prev_xy, prev_heading) = (q.progress, Some((s.x, s.y)), q.heading);
                     o[0] = c.w_contour * q.lateral;
-                    o[1] = c.w_lag * (r.progress - q.progress);
+                    o[1] = c.w_lag_time * (r.progress - q.progress) / r.v_schedule.max(LAG_MIN_SPEED);
                     o[2] = c.w_heading * wrap_angle(q.heading - s.theta);
                     o[3] = c.w_overspeed * (s.vx - r.v).max(0.0);
                     q.kappa
@@ -481,8 +491,9 @@ mod tests {
         // A reference whose curvature steps from 0 to 0.5 1/m at step 3: controls that step with it cost
         // nothing in the relative first-difference row; the same step one step early costs; a plan that
         // alternates its curvature (chatter) costs in the second-difference row, a steady ramp does not.
+        // Eq. 7: the curvature term takes the reference's curvature (contouring takes the projection's).
         let mut cfg = OptimizerConfig::defaults().follow;
-        (cfg.w_dkappa, cfg.w_ddkappa) = (1.0, 1.0);
+        (cfg.objective, cfg.w_dkappa, cfg.w_ddkappa) = (FollowObjectiveKind::Eq7, 1.0, 1.0);
         let v = 2.0;
         let kref = |i: usize| if i >= 3 { 0.5 } else { 0.0 };
         let reference: Vec<RefPoint> = (0..8).map(|i| RefPoint { v, kappa: kref(i), ..Default::default() }).collect();
@@ -520,7 +531,8 @@ mod tests {
     #[test]
     fn contouring_charges_the_distance_from_the_path_not_the_lag_behind_the_reference() {
         // On a circle of radius 3 m: a reference point 1 m ahead of a state that is on the path costs eq. 7
-        // about 1 m of position error; contouring charges only w_lag times the 1 m of progress. A state 0.3 m
+        // about 1 m of position error; contouring charges only w_lag_time times the 0.5 s that 1 m of progress
+        // is at the requested 2 m/s. A state 0.3 m
         // outside the circle costs w_contour times 0.3 whatever its progress; speed counts only above the
         // requested one.
         let pts: Vec<(f64, f64)> = (0..600)
@@ -531,11 +543,11 @@ mod tests {
             .collect();
         let path = Path::from_points(&pts, true, 0.05);
         let mut cfg = OptimizerConfig::defaults().follow;
-        (cfg.w_position, cfg.w_contour, cfg.w_lag, cfg.w_overspeed, cfg.w_heading) = (1.0, 2.0, 0.5, 1.0, 0.0);
+        (cfg.w_position, cfg.w_contour, cfg.w_lag_time, cfg.w_overspeed, cfg.w_heading) = (1.0, 2.0, 1.0, 1.0, 0.0);
         let v = 2.0;
         // One step: ξ at progress 1.0, the reference at 2.0.
         let (rx, ry, rh, rk) = path.at(2.0);
-        let reference = [RefPoint { x: rx, y: ry, theta: rh, v, progress: 2.0, kappa: rk }];
+        let reference = [RefPoint { x: rx, y: ry, theta: rh, v, v_schedule: v, progress: 2.0, kappa: rk }];
         let mut rows = |objective, s_at: f64, radius: f64, vx: f64| {
             cfg.objective = objective;
             let obj = FollowObjective {

@@ -94,7 +94,9 @@ fn fkd_model_follows_the_figure8() {
 /// eq. 7 as the paper has it (its reference at the requested speed from the first step) the same oracle chases
 /// the reference and runs wide. Rollouts at 500 Hz ([optimizer.oracle] physics_hz) to keep the test short.
 /// (eq. 7 with the default reference ramp, `reference_accel_mps2` 4, measured 0.299 m max / 0.264 m mean here,
-/// against 0.638 / 0.426 m without it: the ramp halves eq. 7's deviation at the limit; contouring 0.229 m.)
+/// against 0.638 / 0.426 m without it. Contouring with its lag charged per metre, `w_lag` 0.5, was 0.229 m off;
+/// with the time behind the schedule charged, `w_lag_time` 0.3, 0.003 m at 3.09 m/s: it gives up more speed than
+/// the tires need, the lap-time cost measured in optimizer/README.md.)
 #[test]
 fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
     let r = 1.5;
@@ -123,7 +125,7 @@ fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
     };
     let (max, mean, v) = drive("contouring", "");
     let (eq7_max, _, _) = drive("eq7", "reference_accel_mps2 = 1000.0\n");
-    assert!(max < 0.25 && mean < 0.1, "max deviation {max}, mean {mean}");
+    assert!(max < 0.05 && mean < 0.02, "max deviation {max}, mean {mean}");
     assert!(v < 4.0 && v > 2.5, "mean speed after 2 s {v} m/s: slowed to what the tires hold, not to a crawl");
     assert!(max < 0.5 * eq7_max, "contouring {max} m against eq. 7 {eq7_max} m");
 }
