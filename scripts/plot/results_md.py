@@ -256,6 +256,17 @@ def why(d, follow, beyond, connect):
                 "formulation's: the plans built on the FKD's predictions run wide where the tires saturate."
                 + model_bands_text()
             )
+    pairs = [(r, get(runs, "optim-oracle", r["path"], r["speed_mps"])) for r in (beyond["runs"] if beyond else [])
+             if r["controller"] == "optim-fkd" and r["status"] == "ok"]
+    # Both first laps start from rest (the oracle drives only that one).
+    ratios = sorted(r["laps"][0]["lap_time_s"] / o["laps"][0]["lap_time_s"] for r, o in pairs
+                    if o is not None and o["status"] == "ok" and r.get("laps") and o.get("laps"))
+    if ratios:
+        L.append(
+            f"- **Lap time against the oracle** (the same objective, beyond the paper's speeds; first laps, both from "
+            f"rest): Optim-FKD's lap takes {ratios[0]:.2f}–{ratios[-1]:.2f}× the oracle's (median "
+            f"{ratios[len(ratios) // 2]:.2f}; {sum(1 for x in ratios if x > 1.10)} of {len(ratios)} runs above 1.10×)."
+        )
     bike = [r for r in (follow["runs"] if follow else []) if r["controller"] == "optim-bicycle"]
     worse = []
     for b_ in bike:
@@ -434,7 +445,9 @@ def main(argv):
         "- **Controllers**: `optim-fkd` (the paper's optimizer over the learned FKD, `models/fkd.onnx`), `ikd` "
         "(the learned inverse model fed the reference states, `models/ikd.onnx`), `pure-pursuit` (tuned per speed, "
         "docs/baselines.md), `optim-bicycle` (the same optimizer over the kinematic bicycle), `optim-oracle` (the "
-        "same optimizer over the simulator's own dynamics: the bound)."
+        "same optimizer over the simulator's own dynamics: the bound). The optimizers follow the path with "
+        "`[optimizer.follow] objective` (contouring by default: the requested speed is a limit, not a promise; "
+        "optimizer/README.md)."
     )
     if follow:
         present = set(r["controller"] for r in follow["runs"])
