@@ -56,6 +56,9 @@ pub struct Options {
     /// Where `fkd-estimator`, `fkd-optimizer`, `fkd-updater` are (default `$FKD_BIN_DIR`, else this binary's
     /// folder).
     pub bin_dir: Option<PathBuf>,
+    /// The optimizer's settings of the cycle timings (`OptimizerConfig::defaults()`, or a user's overrides:
+    /// `fkd-bench --config`).
+    pub optimizer: OptimizerConfig,
 }
 
 /// All keys the JSON object always carries (numbers or null), in output order, except `machine`.
@@ -718,7 +721,7 @@ struct Cycles {
 }
 
 fn cycles(o: &Options, path: &Path) -> Cycles {
-    let cfg = OptimizerConfig::defaults();
+    let cfg = o.optimizer.clone();
     let hists = replay::record(path, &cfg);
     let (warm, n) = if o.quick { (10, 40) } else { (20, 2 * hists.len()) };
     let bicycle = replay::follow_times(&mut Replay::new(Box::new(replay::bicycle(&cfg)), path, &cfg, &hists), warm, n);

@@ -3,6 +3,8 @@
 use std::path::PathBuf;
 
 use clap::Parser;
+use fkd_common::config::ConfigFile;
+use fkd_optimizer::OptimizerConfig;
 use fkd_tools::bench::{self, Options};
 
 #[derive(Parser, Debug)]
@@ -36,6 +38,10 @@ struct Args {
     /// Folder of fkd-estimator, fkd-optimizer, fkd-updater (default FKD_BIN_DIR, else this binary's folder).
     #[arg(long, value_name = "DIR")]
     bin_dir: Option<PathBuf>,
+    /// Configuration override file for the cycle timings' optimizer (e.g. `[optimizer.follow] objective`);
+    /// may be given several times. The pipeline and idle-CPU parts run the built-in configuration.
+    #[arg(long, value_name = "FILE")]
+    config: Vec<PathBuf>,
     /// Internal: the receiving process of a hop measurement (TRANSPORT,MSG,TARGET).
     #[arg(long, hide = true, value_name = "SPEC")]
     child: Option<String>,
@@ -50,7 +56,17 @@ fn main() {
         }
         return;
     }
-    let o = Options { quick: a.quick, cpu: a.cpu, model: a.model, bin_dir: a.bin_dir };
+    let optimizer = match ConfigFile::load(&a.config)
+        .map_err(|e| e.to_string())
+        .and_then(|c| OptimizerConfig::from_config(&c).map_err(|e| e.to_string()))
+    {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("fkd-bench: error: --config {:?}: {e}", a.config);
+            std::process::exit(2);
+        }
+    };
+    let o = Options { quick: a.quick, cpu: a.cpu, model: a.model, bin_dir: a.bin_dir, optimizer };
     let m = bench::run(&o);
     print!("{}", bench::summary(&m));
     if a.json {
