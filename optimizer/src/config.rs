@@ -100,7 +100,8 @@ pub struct FollowConfig {
     pub w_contour: f64,
     /// Contouring: weight on the time behind the requested speed's schedule [1/s] (the pull forward): the
     /// progress short of the reference divided by the requested speed, so the pull is the same at every speed
-    /// (a weight in metres that holds the line at 6 m/s left the car 10 % slow at 1 m/s: docs/experiments.md).
+    /// (a weight in metres that holds the line at 6 m/s left the car 10 % slow at 1 m/s: optimizer/README.md
+    /// "Contouring").
     pub w_lag_time: f64,
     /// Contouring: weight on the predicted speed above the requested one [s/m] (replaces w_speed's row).
     pub w_overspeed: f64,
