@@ -27,7 +27,7 @@ use serde::Serialize;
 use crate::closed_loop::{
     build_planner, build_reach_planner, is_optimizer, load_path, planner_outcome, run_laps, Controller, LapRun,
 };
-use crate::lockstep::{Lockstep, LockstepError, LockstepStats, Trace};
+use crate::lockstep::{Lockstep, LockstepError, LockstepStats, PlannerStats, Trace};
 use crate::metrics::{quantile, LapMetrics};
 
 /// Wall-clock solve times of a run.
@@ -43,7 +43,8 @@ pub struct SolveStats {
 }
 
 impl SolveStats {
-    pub fn of(times_s: &[f64]) -> Self {
+    /// From every solve's wall-clock time and the driver's counts (the iterations of the successful solves).
+    pub fn of(times_s: &[f64], planner: &PlannerStats) -> Self {
         if times_s.is_empty() {
             return Self::default();
         }
@@ -51,7 +52,9 @@ impl SolveStats {
         let mean_ms = v.iter().sum::<f64>() / v.len() as f64;
         let p50_ms = quantile(&mut v, 0.5);
         let p99_ms = quantile(&mut v, 0.99);
-        Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms, mean_iterations: 0.0 }
+        let ok = planner.solves - planner.plan_errors;
+        let mean_iterations = if ok == 0 { 0.0 } else { planner.iterations as f64 / ok as f64 };
+        Self { count: v.len(), p50_ms, p99_ms, max_ms: v[v.len() - 1], mean_ms, mean_iterations }
     }
 }
 
@@ -84,9 +87,7 @@ impl RunOutcome {
         trace: &Trace,
         trace_hz: f64,
     ) {
-        self.solve = SolveStats::of(solve_times_s);
-        let ok = stats.planner.solves - stats.planner.plan_errors;
-        self.solve.mean_iterations = if ok == 0 { 0.0 } else { stats.planner.iterations as f64 / ok as f64 };
+        self.solve = SolveStats::of(solve_times_s, &stats.planner);
         self.plan_errors = stats.planner.plan_errors;
         self.sim_seconds = stats.sim_seconds;
         if self.error.is_none() {
