@@ -12,8 +12,9 @@
 //! seconds, deterministic, or `measured` wall-clock time, rounded up to the 1 ms tick). The `ControlPlan` is
 //! published at solve start + latency, with the provenance of its origin estimate, and passes through the
 //! [`UpdaterCore`] (drop the elapsed controls, absolute slot times) to the executor's queue. The next solve
-//! starts when the plan is published, or `min_replan_period_s` after the previous start if that is later
-//! (default 0: as fast as it solves). Before each solve the driver tells the planner its committed controls
+//! starts when the plan is published and a new estimate has come since the last solve's origin (as
+//! `fkd-optimizer`: one plan per estimate), or `min_replan_period_s` after the previous start if that is later
+//! (default 0: as fast as it solves and the estimates come). Before each solve the driver tells the planner its committed controls
 //! ([`Commitment`], `[optimizer.commit]`): the executor's actuations and the queue in force up to the time the
 //! plan will be published (solve start + the latency charged: the fixed latency, or with measured latency the
 //! last solve's). A planner error publishes nothing (counted): the executor runs out its
@@ -380,6 +381,9 @@ pub struct PlannerDriver {
     plan: Plan,
     /// The newest estimate the history kept (the origin's provenance).
     origin: Option<StateEstimate>,
+    /// The sequence number of the estimate the last solve started from: as `fkd-optimizer`, the driver plans
+    /// once per new estimate, never twice from the same origin.
+    planned_seq: Option<u64>,
     pending: Option<Box<ControlPlan>>,
     next_solve_ns: u64,
     seq: u64,
@@ -420,6 +424,7 @@ impl PlannerDriver {
             buf: [State::default(); HISTORY],
             plan: Plan::new(),
             origin: None,
+            planned_seq: None,
             pending: None,
             next_solve_ns: 0,
             seq: 0,
@@ -455,7 +460,8 @@ impl PlannerDriver {
 
     /// One tick: a due solve, then a due publication through the updater (returns the new queue).
     fn on_tick(&mut self, t: u64, tick_ns: u64, sink: &mut impl Sink) -> Result<Option<ControlQueue>, RecordError> {
-        if self.pending.is_none() && t >= self.next_solve_ns {
+        let new_origin = self.origin.is_some_and(|o| Some(o.seq) != self.planned_seq);
+        if self.pending.is_none() && t >= self.next_solve_ns && new_origin {
             self.solve(t, tick_ns);
         }
         let Some(p) = self.pending.take_if(|p| t >= p.t_pub_ns) else {
@@ -486,6 +492,7 @@ impl PlannerDriver {
                 return;
             }
         };
+        self.planned_seq = self.origin.map(|o| o.seq);
         self.committed.clear();
         if self.commit_cfg.enabled {
             // Fixed latency charges `latency_s` every solve (and `last_charged_ns` starts there); measured latency

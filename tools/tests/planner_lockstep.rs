@@ -104,6 +104,57 @@ impl Planner for FailsLater {
     }
 }
 
+/// Pure pursuit that records the origin time of every plan it is asked for.
+struct RecordsOrigins {
+    inner: Box<dyn Planner>,
+    origins: std::rc::Rc<std::cell::RefCell<Vec<u64>>>,
+}
+
+impl Planner for RecordsOrigins {
+    fn name(&self) -> &str {
+        "records-origins"
+    }
+    fn tau_s(&self) -> f64 {
+        self.inner.tau_s()
+    }
+    fn plan(&mut self, history: &[State; HISTORY], t_origin_ns: u64, out: &mut Plan) -> Result<(), PlanError> {
+        self.origins.borrow_mut().push(t_origin_ns);
+        self.inner.plan(history, t_origin_ns, out)
+    }
+    fn reset(&mut self) {
+        self.inner.reset()
+    }
+}
+
+/// As `fkd-optimizer`, the driver plans once per new estimate: a planner faster than the sensor (pure pursuit
+/// with the measured latency, a 1 ms tick charged) is not asked again for the origin it just planned from.
+/// (Before, it replanned every tick from the same estimate, so a fast solver replanned 5x as often in the
+/// lockstep as it does live.)
+#[test]
+fn a_planner_faster_than_the_sensor_plans_once_per_estimate() {
+    let mut cfg = ConfigFile::builtin();
+    cfg.apply_str("[lockstep]\nlatency = \"measured\"\n", "test").unwrap();
+    let path = figure8();
+    start_on_path(&mut cfg, &path).unwrap();
+    let origins = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
+    let inner = build_planner(&cfg, &Controller::PurePursuit, &path, 2.0).unwrap();
+    let planner = Box::new(RecordsOrigins { inner, origins: origins.clone() });
+    let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner).unwrap();
+    let mut trace = Trace::default();
+    let seconds = 3.0;
+    sys.run(seconds, &mut trace).unwrap();
+    let o = origins.borrow();
+    let sim: toml::Table = cfg.section("sim").unwrap();
+    let sensor_hz = sim["sensor_hz"].as_float().unwrap();
+    eprintln!("{} plans in {seconds} s at {sensor_hz} Hz estimates; {:?}", o.len(), sys.stats().planner);
+    assert!(o.windows(2).all(|w| w[1] > w[0]), "a plan from the same (or an older) origin as the one before");
+    // Strictly later origins: at most one plan per estimate; and none skipped: one for (nearly) every one.
+    let span_s = (o[o.len() - 1] - o[0]) as f64 * 1e-9;
+    assert!(span_s > 2.0, "plans from {span_s} s of the {seconds} s run");
+    assert!(o.len() as f64 >= 0.95 * span_s * sensor_hz, "{} plans over {span_s} s of estimates", o.len());
+    assert!(trace.truth.last().unwrap().state.vx > 1.5, "the car drives");
+}
+
 #[test]
 fn a_failing_planner_leaves_the_watchdog_to_brake_and_the_car_stops() {
     let mut cfg = ConfigFile::builtin();
