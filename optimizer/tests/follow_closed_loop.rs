@@ -107,11 +107,11 @@ fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
         })
         .collect();
     let path = fkd_common::geometry::Path::from_points(&pts, true, 0.05);
-    let drive = |objective: &str, ramp: &str| {
+    let drive = |objective: &str, extra: &str| {
         let mut car = car_at(0.0, 0.0, 0.0);
         let mut cfg = fkd_common::config::ConfigFile::builtin();
         let text =
-            format!("[optimizer.oracle]\nphysics_hz = 500.0\n[optimizer.follow]\nobjective = \"{objective}\"\n{ramp}");
+            format!("[optimizer.oracle]\nphysics_hz = 500.0\n[optimizer.follow]\nobjective = \"{objective}\"\n{extra}");
         cfg.apply_str(&text, "test").unwrap();
         let ocfg = OptimizerConfig::from_config(&cfg).unwrap();
         let oracle = SimOracle::from_config(&cfg, TAU).unwrap();
@@ -120,11 +120,15 @@ fn contouring_slows_for_a_corner_the_model_says_it_cannot_hold() {
         let (max, mean) = deviation(&tr, &path, (2.0 / TAU) as usize);
         let late = &tr.states[(2.0 / TAU) as usize..];
         let v = late.iter().map(|s| s.vx).sum::<f64>() / late.len() as f64;
-        eprintln!("{objective} oracle, 6 m/s asked on r = {r} m, after 2 s: max deviation {max:.3} m, mean {mean:.3} m, speed {v:.2} m/s");
+        eprintln!("{objective} oracle, 6 m/s asked on r = {r} m, after 2 s: max deviation {max:.3} m, mean {mean:.3} m, speed {v:.2} m/s ({})", extra.replace('\n', " "));
         (max, mean, v)
     };
     let (max, mean, v) = drive("contouring", "");
     let (eq7_max, _, _) = drive("eq7", "reference_accel_mps2 = 1000.0\n");
+    // Real-time iteration (2 Gauss-Newton iterations a warm solve) holds the corner too: measured 0.007 m (with
+    // the lag charged per metre it ran 1.0 m wide, docs/realtime.md "Real-time iteration again").
+    let (rti_max, rti_mean, _) = drive("contouring", "[optimizer.solver]\nwarm_max_iterations = 2\n");
+    assert!(rti_max < 0.05 && rti_mean < 0.02, "RTI 2: max deviation {rti_max}, mean {rti_mean}");
     assert!(max < 0.05 && mean < 0.02, "max deviation {max}, mean {mean}");
     assert!(v < 4.0 && v > 2.5, "mean speed after 2 s {v} m/s: slowed to what the tires hold, not to a crawl");
     assert!(max < 0.5 * eq7_max, "contouring {max} m against eq. 7 {eq7_max} m");
