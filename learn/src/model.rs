@@ -89,6 +89,24 @@ pub fn past_of(past: &[[Control; HISTORY]], b: usize) -> &[Control; HISTORY] {
     &past[if past.len() == 1 { 0 } else { b }]
 }
 
+/// The leading steps candidate `b` shares with candidate 0 in a `rollout` call: where its history and past
+/// controls are candidate 0's, the number of its first controls equal to candidate 0's (`n` if all are); 0 for
+/// candidate 0 itself or another origin. A deterministic model gives these steps candidate 0's states, so it
+/// need not roll them out again (a forward-difference Jacobian's column changes one control: the oracle's
+/// plant copies, the FKD's chunks).
+pub fn steps_shared_with_first(
+    histories: &[[State; HISTORY]],
+    past: &[[Control; HISTORY]],
+    controls: &[Control],
+    n: usize,
+    b: usize,
+) -> usize {
+    if b == 0 || history_of(histories, b) != history_of(histories, 0) || past_of(past, b) != past_of(past, 0) {
+        return 0;
+    }
+    (0..n).find(|&i| controls[b * n + i] != controls[i]).unwrap_or(n)
+}
+
 /// The kinematic bicycle: the car does exactly the commanded `(v, omega)`, within the steering limit
 /// (`|omega| <= |v| * kappa_max`), integrated exactly along arcs. No slip, no lag, no speed dynamics: the
 /// model the paper's learned one is compared against.

@@ -32,7 +32,9 @@ use prost::Message;
 
 use crate::features::{self, FkdLayout, FKD_IN, FKD_OUT, IKD_IN, IKD_OUT};
 use crate::mlp::MlpWeights;
-use crate::model::{check_rollout_shapes, history_of, past_of, ForwardModel, ModelError, CHUNK, HISTORY};
+use crate::model::{
+    check_rollout_shapes, history_of, past_of, steps_shared_with_first, ForwardModel, ModelError, CHUNK, HISTORY,
+};
 
 /// `layout` metadata of an FKD model of layout v1: the tensor layout of [`crate::features`] (input `[B, 80]` =
 /// 10 past states then 10 controls, output `[B, 60]` = the next 10 states, all in the frame of the newest
@@ -480,8 +482,8 @@ struct Recurrence {
     hist: Vec<[State; HISTORY]>,
     past: Vec<[Control; HISTORY]>,
     origins: Vec<State>,
-    /// Candidate `b` has had candidate 0's inputs in every chunk so far.
-    same_as_first: Vec<bool>,
+    /// The leading steps candidate `b` shares with candidate 0 ([`steps_shared_with_first`]).
+    shared: Vec<usize>,
     /// The row of candidate `b` in this chunk's call (candidate 0's row where it shares it).
     slot: Vec<usize>,
     /// Distinct rows of this chunk's call, and the rows it runs (padded: [`padded_rows`]).
@@ -508,23 +510,29 @@ impl Recurrence {
             hist: Vec::new(),
             past: Vec::new(),
             origins: Vec::new(),
-            same_as_first: Vec::new(),
+            shared: Vec::new(),
             slot: Vec::new(),
             distinct: 0,
             rows: 0,
         }
     }
 
-    fn start(&mut self, histories: &[[State; HISTORY]], past: &[[Control; HISTORY]], batch: usize) {
+    fn start(
+        &mut self,
+        histories: &[[State; HISTORY]],
+        past: &[[Control; HISTORY]],
+        controls: &[Control],
+        n: usize,
+        batch: usize,
+    ) {
         self.hist.clear();
         self.hist.extend((0..batch).map(|b| *history_of(histories, b)));
         self.past.clear();
         self.past.extend((0..batch).map(|b| *past_of(past, b)));
         self.origins.clear();
         self.origins.resize(batch, State::default());
-        self.same_as_first.clear();
-        let (h0, p0) = (self.hist[0], self.past[0]);
-        self.same_as_first.extend((0..batch).map(|b| b > 0 && self.hist[b] == h0 && self.past[b] == p0));
+        self.shared.clear();
+        self.shared.extend((0..batch).map(|b| steps_shared_with_first(histories, past, controls, n, b)));
         self.slot.clear();
         self.slot.resize(batch, 0);
     }
@@ -536,14 +544,15 @@ impl Recurrence {
     }
 
     /// Decides which candidates chunk `k` runs a row for; returns the rows of the call.
-    fn plan(&mut self, controls: &[Control], n: usize, k: usize) -> usize {
-        let first = Self::chunk(controls, n, k, 0);
+    fn plan(&mut self, n: usize, k: usize) -> usize {
+        // Chunk k and every chunk before it equal candidate 0's: its steps up to the chunk's end are shared (the
+        // padding past n repeats control n - 1, inside the last chunk's range).
+        let end = ((k + 1) * CHUNK).min(n);
         let mut distinct = 1;
         for b in 1..self.slot.len() {
-            if self.same_as_first[b] && Self::chunk(controls, n, k, b) == first {
+            if self.shared[b] >= end {
                 self.slot[b] = 0;
             } else {
-                self.same_as_first[b] = false;
                 self.slot[b] = distinct;
                 distinct += 1;
             }
@@ -665,10 +674,10 @@ impl ForwardModel for OnnxFkd {
         out: &mut [State],
     ) -> Result<(), ModelError> {
         let batch = check_rollout_shapes(histories, past, controls, n, out)?;
-        self.rec.start(histories, past, batch);
+        self.rec.start(histories, past, controls, n, batch);
         for k in 0..n.div_ceil(CHUNK) {
             let rec = &mut self.rec;
-            let rows = rec.plan(controls, n, k);
+            let rows = rec.plan(n, k);
             let rows = self.runner.run(rows, |inp| rec.fill(controls, n, k, inp))?;
             self.rec.take(rows, n, k, out)?;
         }
@@ -724,10 +733,10 @@ impl ForwardModel for MlpFkd {
         out: &mut [State],
     ) -> Result<(), ModelError> {
         let batch = check_rollout_shapes(histories, past, controls, n, out)?;
-        self.rec.start(histories, past, batch);
+        self.rec.start(histories, past, controls, n, batch);
         let width = self.rec.layout.inputs();
         for k in 0..n.div_ceil(CHUNK) {
-            let rows = self.rec.plan(controls, n, k);
+            let rows = self.rec.plan(n, k);
             self.input.resize(rows * width, 0.0);
             self.output.resize(rows * FKD_OUT, 0.0);
             self.rec.fill(controls, n, k, &mut self.input);
@@ -807,15 +816,15 @@ mod tests {
         m.rollout(&h, &p, &controls, n, &mut out).unwrap();
         // The last chunk: every candidate differs (each changed control is in it or before it).
         assert_eq!(m.rec.rows, 21);
-        m.rec.start(&h, &p, 21);
-        assert_eq!(m.rec.plan(&controls, n, 0), padded_rows(11, 21), "chunk 0: candidate 0 and steps 0..9");
+        m.rec.start(&h, &p, &controls, n, 21);
+        assert_eq!(m.rec.plan(n, 0), padded_rows(11, 21), "chunk 0: candidate 0 and steps 0..9");
         assert_eq!(padded_rows(11, 21), 12);
         // Different histories share nothing.
         let hs: Vec<[State; HISTORY]> =
             (0..21).map(|b| [State { vx: 1.0 + b as f64 * 1e-3, ..State::default() }; HISTORY]).collect();
         m.rollout(&hs, &p, &controls, n, &mut out).unwrap();
-        m.rec.start(&hs, &p, 21);
-        assert_eq!(m.rec.plan(&controls, n, 0), 21);
+        m.rec.start(&hs, &p, &controls, n, 21);
+        assert_eq!(m.rec.plan(n, 0), 21);
         assert_eq!((padded_rows(3, 41), padded_rows(17, 37), padded_rows(37, 37)), (3, 20, 37));
     }
 

@@ -21,7 +21,7 @@ use fkd_executor::core::{ExecutorConfig, ExecutorCore};
 use fkd_sim::{Car, SimParams};
 
 use crate::{ForwardModel, ModelError, HISTORY};
-use fkd_learn::model::{check_rollout_shapes, history_of};
+use fkd_learn::model::{check_rollout_shapes, history_of, steps_shared_with_first};
 
 /// The simulated car behind the executor's mapping, stepped one control period at a time. The oracle's core,
 /// and a car for closed-loop tests.
@@ -94,8 +94,9 @@ impl SimCar {
 
 /// The simulator's true dynamics as a [`ForwardModel`].
 ///
-/// **Shared prefixes.** A candidate whose origin ξ equals candidate 0's and whose first `j` controls equal
-/// candidate 0's (a forward-difference Jacobian's column changes one control) is in candidate 0's plant state
+/// **Shared prefixes.** A candidate whose history equals candidate 0's and whose first `j` controls equal
+/// candidate 0's ([`steps_shared_with_first`]; a forward-difference Jacobian's column changes one control) is in
+/// candidate 0's plant state
 /// after those `j` steps, hidden state included, so its rollout starts there from a copy of candidate 0's car
 /// instead of from ξ: the same states bit for bit (the plant is deterministic), about half the plant steps of
 /// a Jacobian.
@@ -150,12 +151,9 @@ impl ForwardModel for SimOracle {
         if self.prefix.len() < n {
             self.prefix.resize(n, self.template.clone());
         }
-        let xi0 = history_of(histories, 0)[HISTORY - 1];
         for b in 0..batch {
             let xi = history_of(histories, b)[HISTORY - 1];
-            // Steps shared with candidate 0 (none for candidate 0 itself or another origin).
-            let shared =
-                if b == 0 || xi != xi0 { 0 } else { (0..n).find(|&i| controls[b * n + i] != controls[i]).unwrap_or(n) };
+            let shared = steps_shared_with_first(histories, past, controls, n, b);
             if shared == n {
                 out.copy_within(0..n, b * n);
                 continue;
