@@ -80,45 +80,22 @@ fn the_planner_lockstep_is_deterministic_for_a_seed() {
     assert!(a.truth != c.truth, "another seed, other sensor noise, another trace");
 }
 
-/// Pure pursuit that fails every plan from `fail_after_ns` on.
-struct FailsLater {
+/// A planner with a hook called with each plan's origin time before the inner planner plans: an error from the
+/// hook is the plan's error (an injected failure), or the hook just records.
+struct Hooked<F: FnMut(u64) -> Result<(), PlanError>> {
     inner: Box<dyn Planner>,
-    fail_after_ns: u64,
+    hook: F,
 }
 
-impl Planner for FailsLater {
+impl<F: FnMut(u64) -> Result<(), PlanError>> Planner for Hooked<F> {
     fn name(&self) -> &str {
-        "fails-later"
+        "hooked"
     }
     fn tau_s(&self) -> f64 {
         self.inner.tau_s()
     }
     fn plan(&mut self, history: &[State; HISTORY], t_origin_ns: u64, out: &mut Plan) -> Result<(), PlanError> {
-        if t_origin_ns >= self.fail_after_ns {
-            return Err(PlanError::Config("injected failure".into()));
-        }
-        self.inner.plan(history, t_origin_ns, out)
-    }
-    fn reset(&mut self) {
-        self.inner.reset()
-    }
-}
-
-/// Pure pursuit that records the origin time of every plan it is asked for.
-struct RecordsOrigins {
-    inner: Box<dyn Planner>,
-    origins: std::rc::Rc<std::cell::RefCell<Vec<u64>>>,
-}
-
-impl Planner for RecordsOrigins {
-    fn name(&self) -> &str {
-        "records-origins"
-    }
-    fn tau_s(&self) -> f64 {
-        self.inner.tau_s()
-    }
-    fn plan(&mut self, history: &[State; HISTORY], t_origin_ns: u64, out: &mut Plan) -> Result<(), PlanError> {
-        self.origins.borrow_mut().push(t_origin_ns);
+        (self.hook)(t_origin_ns)?;
         self.inner.plan(history, t_origin_ns, out)
     }
     fn reset(&mut self) {
@@ -138,7 +115,8 @@ fn a_planner_faster_than_the_sensor_plans_once_per_estimate() {
     start_on_path(&mut cfg, &path).unwrap();
     let origins = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
     let inner = build_planner(&cfg, &Controller::PurePursuit, &path, 2.0).unwrap();
-    let planner = Box::new(RecordsOrigins { inner, origins: origins.clone() });
+    let seen = origins.clone();
+    let planner = Box::new(Hooked { inner, hook: move |t| Ok(seen.borrow_mut().push(t)) });
     let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner).unwrap();
     let mut trace = Trace::default();
     let seconds = 3.0;
@@ -164,7 +142,10 @@ fn a_failing_planner_leaves_the_watchdog_to_brake_and_the_car_stops() {
     let start = 1_000_000_000;
     let fail_at = start + 4_000_000_000;
     let inner = build_planner(&cfg, &Controller::PurePursuit, &path, 2.0).unwrap();
-    let planner = Box::new(FailsLater { inner, fail_after_ns: fail_at });
+    // Pure pursuit that fails every plan from `fail_at` on.
+    let fails_later =
+        move |t: u64| if t >= fail_at { Err(PlanError::Config("injected failure".into())) } else { Ok(()) };
+    let planner = Box::new(Hooked { inner, hook: fails_later });
     let mut sys = Lockstep::with_planner(&cfg, start, planner).unwrap();
     let mut trace = Trace::default();
     sys.run(7.0, &mut trace).unwrap();
