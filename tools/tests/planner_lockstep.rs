@@ -116,7 +116,13 @@ fn a_planner_faster_than_the_sensor_plans_once_per_estimate() {
     let origins = std::rc::Rc::new(std::cell::RefCell::new(Vec::new()));
     let inner = build_planner(&cfg, &Controller::PurePursuit, &path, 2.0).unwrap();
     let seen = origins.clone();
-    let planner = Box::new(Hooked { inner, hook: move |t| Ok(seen.borrow_mut().push(t)) });
+    let planner = Box::new(Hooked {
+        inner,
+        hook: move |t| {
+            seen.borrow_mut().push(t);
+            Ok(())
+        },
+    });
     let mut sys = Lockstep::with_planner(&cfg, 1_000_000_000, planner).unwrap();
     let mut trace = Trace::default();
     let seconds = 3.0;
