@@ -96,10 +96,9 @@ impl SimCar {
 ///
 /// **Shared prefixes.** A candidate whose history equals candidate 0's and whose first `j` controls equal
 /// candidate 0's ([`steps_shared_with_first`]; a forward-difference Jacobian's column changes one control) is in
-/// candidate 0's plant state
-/// after those `j` steps, hidden state included, so its rollout starts there from a copy of candidate 0's car
-/// instead of from ξ: the same states bit for bit (the plant is deterministic), about half the plant steps of
-/// a Jacobian.
+/// candidate 0's plant state after those `j` steps, hidden state included, so its rollout starts there from a
+/// copy of candidate 0's car instead of from ξ: the same states bit for bit (the plant is deterministic), about
+/// half the plant steps of a Jacobian.
 pub struct SimOracle {
     template: SimCar,
     car: SimCar,
