@@ -14,10 +14,10 @@
 //! [`UpdaterCore`] (drop the elapsed controls, absolute slot times) to the executor's queue. The next solve
 //! starts when the plan is published and a new estimate has come since the last solve's origin (as
 //! `fkd-optimizer`: one plan per estimate), or `min_replan_period_s` after the previous start if that is later
-//! (default 0: as fast as it solves and the estimates come). Before each solve the driver tells the planner its committed controls
-//! ([`Commitment`], `[optimizer.commit]`): the executor's actuations and the queue in force up to the time the
-//! plan will be published (solve start + the latency charged: the fixed latency, or with measured latency the
-//! last solve's). A planner error publishes nothing (counted): the executor runs out its
+//! (default 0: as fast as it solves and the estimates come). Before each solve the driver tells the planner its
+//! committed controls ([`Commitment`], `[optimizer.commit]`): the executor's actuations and the queue in force up
+//! to the time the plan will be published (solve start + the latency charged: the fixed latency, or with
+//! measured latency the last solve's). A planner error publishes nothing (counted): the executor runs out its
 //! queue and its watchdog brakes, as live.
 
 use std::collections::VecDeque;
