@@ -543,14 +543,14 @@ pub fn training_metadata(summary: &serde_json::Value, model: &str) -> Vec<(Strin
     m
 }
 
-/// Writes `dir/fkd.onnx` and `dir/ikd.onnx` from trained weights: the contract metadata of each plus
-/// [`training_metadata`] of `summary`. Returns the two paths.
+/// Writes `dir/fkd.onnx` and (when given) `dir/ikd.onnx` from trained weights: the contract metadata of each
+/// plus [`training_metadata`] of `summary`. Returns the paths written.
 pub fn export_trained(
     dir: &Path,
     fkd: &MlpWeights,
-    ikd: &MlpWeights,
+    ikd: Option<&MlpWeights>,
     summary: &serde_json::Value,
-) -> Result<(std::path::PathBuf, std::path::PathBuf), ExportError> {
+) -> Result<(std::path::PathBuf, Option<std::path::PathBuf>), ExportError> {
     let out = (dir.join("fkd.onnx"), dir.join("ikd.onnx"));
     // The layout follows from the network's input width (v1: 80, v2: 100 with the past controls).
     let layout = crate::features::FkdLayout::from_inputs(fkd.inputs()).ok_or_else(|| {
@@ -565,8 +565,9 @@ pub fn export_trained(
     meta.push(("prior".into(), fkd.prior.metadata().into()));
     meta.extend(training_metadata(summary, "fkd"));
     write_onnx(&out.0, fkd, &meta)?;
+    let Some(ikd) = ikd else { return Ok((out.0, None)) };
     let mut meta = crate::onnx_model::ikd_metadata();
     meta.extend(training_metadata(summary, "ikd"));
     write_onnx(&out.1, ikd, &meta)?;
-    Ok(out)
+    Ok((out.0, Some(out.1)))
 }

@@ -97,6 +97,9 @@ pub struct TrainConfig {
     /// Threads of a native step (None: `FKD_TRAIN_THREADS`, else the available cores); the weights do not
     /// depend on it beyond float summation order.
     pub threads: Option<usize>,
+    /// Also train the IKD baseline on the same batches (false: the FKD only, e.g. for the models of on-policy
+    /// rounds, which only drive; the FKD's weights do not depend on it).
+    pub ikd: bool,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -117,6 +120,7 @@ impl Default for TrainConfig {
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
+            ikd: true,
             progress: false,
         }
     }
@@ -578,10 +582,11 @@ pub struct TrainSummary {
     pub train_config: TrainConfig,
     pub threads: usize,
     pub fkd: ModelSummary,
-    pub ikd: ModelSummary,
+    /// None when the IKD was not trained (`TrainConfig::ikd` false).
+    pub ikd: Option<ModelSummary>,
     /// IKD on the validation windows: RMS error of the predicted controls (v [m/s], omega [rad/s]).
-    pub ikd_val_rmse_v: f64,
-    pub ikd_val_rmse_omega: f64,
+    pub ikd_val_rmse_v: Option<f64>,
+    pub ikd_val_rmse_omega: Option<f64>,
     /// FKD (recurrent, open loop over 3 s) and the bicycle `KinematicBicycle::new(tau, 0.324, 0.499)` on the
     /// validation windows, at 0.5 / 1 / 2 / 3 s.
     pub validation: Vec<BandErrors>,
@@ -591,7 +596,8 @@ pub struct TrainSummary {
 /// What training produces.
 pub struct Trained {
     pub fkd: MlpWeights,
-    pub ikd: MlpWeights,
+    /// None when the IKD was not trained (`TrainConfig::ikd` false).
+    pub ikd: Option<MlpWeights>,
     pub summary: TrainSummary,
 }
 
@@ -991,27 +997,39 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     };
     let fkd_init = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
     let ikd_init = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
-    let (fkd_net, fkd_summary, ikd_net, ikd_summary) = match cfg.backend {
+    let (fkd_net, fkd_summary, ikd_trained) = match cfg.backend {
         Backend::Candle => {
             let mut fl = CandleLearner::new(fkd_init, fkd_loss, cfg.lr)?;
             let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            let mut il = CandleLearner::new(ikd_init, ikd_loss, cfg.lr)?;
-            let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-            (fl.net, fs, il.net, is)
+            let ikd = if cfg.ikd {
+                let mut il = CandleLearner::new(ikd_init, ikd_loss, cfg.lr)?;
+                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+                Some((il.net, is))
+            } else {
+                None
+            };
+            (fl.net, fs, ikd)
         }
         Backend::Native => {
             let mut fl = NativeLearner::new(&fkd_init.export()?, Kind::Fkd, cfg.batch, threads);
             let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            let mut il = NativeLearner::new(&ikd_init.export()?, Kind::Ikd, cfg.batch, threads);
-            let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-            (Trainable::from_weights(&fl.weights())?, fs, Trainable::from_weights(&il.weights())?, is)
+            let ikd = if cfg.ikd {
+                let mut il = NativeLearner::new(&ikd_init.export()?, Kind::Ikd, cfg.batch, threads);
+                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+                Some((Trainable::from_weights(&il.weights())?, is))
+            } else {
+                None
+            };
+            (Trainable::from_weights(&fl.weights())?, fs, ikd)
         }
     };
 
     let fkd = fkd_net.export()?;
-    let ikd = ikd_net.export()?;
     let validation = evaluate(ds, &fkd_net.mlp_detached()?, &val)?;
-    let (rv, rw) = ikd_rmse(&ikd_net.mlp_detached()?, &val, &dev)?;
+    let (ikd, ikd_summary, rmse) = match ikd_trained {
+        Some((net, s)) => (Some(net.export()?), Some(s), Some(ikd_rmse(&net.mlp_detached()?, &val, &dev)?)),
+        None => (None, None, None),
+    };
     let summary = TrainSummary {
         data: ds.counts.clone(),
         dataset_config: ds.config.clone(),
@@ -1019,8 +1037,8 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         threads,
         fkd: fkd_summary,
         ikd: ikd_summary,
-        ikd_val_rmse_v: rv,
-        ikd_val_rmse_omega: rw,
+        ikd_val_rmse_v: rmse.map(|r| r.0),
+        ikd_val_rmse_omega: rmse.map(|r| r.1),
         validation,
         seconds: t_start.elapsed().as_secs_f64(),
     };
@@ -1357,24 +1375,30 @@ mod tests {
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
+            ikd: true,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
         let e = &a.summary.fkd.epochs;
         assert!(e[3].train_loss < 0.5 * e[0].train_loss, "{e:?}");
         assert!(e[3].val_loss < e[0].val_loss, "{e:?}");
-        let ie = &a.summary.ikd.epochs;
+        let (ikd, ikd_summary) = (a.ikd.as_ref().unwrap(), a.summary.ikd.as_ref().unwrap());
+        let ie = &ikd_summary.epochs;
         assert!(ie[3].train_loss < ie[0].train_loss, "{ie:?}");
-        assert_eq!(a.summary.fkd.iterations, a.summary.ikd.iterations, "the same batches");
+        assert_eq!(a.summary.fkd.iterations, ikd_summary.iterations, "the same batches");
         a.fkd.validate().unwrap();
-        a.ikd.validate().unwrap();
-        assert_eq!((a.fkd.inputs(), a.fkd.outputs(), a.ikd.inputs(), a.ikd.outputs()), (80, 60, 120, 20));
+        ikd.validate().unwrap();
+        assert_eq!((a.fkd.inputs(), a.fkd.outputs(), ikd.inputs(), ikd.outputs()), (80, 60, 120, 20));
         assert_eq!(a.summary.validation.len(), BANDS.len(), "all, 3 speed bands, 3 lateral-acceleration bands");
         assert_eq!(a.summary.validation[0].windows, ds.counts.val_windows);
 
         let b = train(&ds, &cfg).unwrap();
         assert_eq!(a.fkd, b.fkd, "same seed, same FKD weights");
         assert_eq!(a.ikd, b.ikd, "same seed, same IKD weights");
+        // Without the IKD: no IKD, and the same FKD (its batches and initialization do not depend on it).
+        let f = train(&ds, &TrainConfig { ikd: false, ..cfg.clone() }).unwrap();
+        assert!(f.ikd.is_none() && f.summary.ikd.is_none() && f.summary.ikd_val_rmse_v.is_none());
+        assert_eq!(a.fkd, f.fkd, "the FKD does not depend on whether the IKD is trained");
         let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg }).unwrap();
         assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
     }
@@ -1420,6 +1444,7 @@ mod tests {
             max_grad_norm: 10.0,
             backend: Backend::Native,
             threads: None,
+            ikd: true,
             progress: false,
         };
         let v1 = train(&ds, &cfg).unwrap();

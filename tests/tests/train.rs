@@ -73,6 +73,14 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     assert_eq!(h.iter().map(|h| h["horizon_s"].as_f64().unwrap()).collect::<Vec<_>>(), [0.5, 1.0, 2.0, 3.0]);
     assert!(h.iter().all(|h| h["pos_median_m"].as_f64().unwrap().is_finite()));
 
+    // --fkd-only into b (which holds ob's IKD): the same FKD, and no IKD left from the earlier run.
+    let of = train(&[&rec], &b, &[&tiny[..], &["--fkd-only"]].concat());
+    assert!(of.status.success(), "{}", stderr(&of));
+    assert_eq!(read(&a, "fkd_weights.json"), read(&b, "fkd_weights.json"), "--fkd-only trains the same FKD");
+    assert!(b.join("fkd.onnx").exists() && !b.join("ikd.onnx").exists() && !b.join("ikd_weights.json").exists());
+    let s: serde_json::Value = serde_json::from_str(&read(&b, "summary.json")).unwrap();
+    assert!(s["ikd"].is_null() && s["fkd"]["epochs"].as_array().unwrap().len() == 4, "{}", s["ikd"]);
+
     exported_models_match_candle_on_the_validation_windows(&rec, &a);
     for p in [&rec, &a, &b] {
         let _ = std::fs::remove_dir_all(p);

@@ -77,6 +77,11 @@ struct Args {
     /// Threads of a native step (default: FKD_TRAIN_THREADS, else every core).
     #[arg(long)]
     threads: Option<usize>,
+    /// Train the FKD only (no IKD baseline: no ikd_weights.json, no ikd.onnx; any left in --out from an
+    /// earlier run are removed). The FKD's weights are the same as with the IKD; it saves the IKD's share of
+    /// the time (about a sixth), e.g. for the models of on-policy rounds, which only drive.
+    #[arg(long)]
+    fkd_only: bool,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -115,6 +120,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         max_grad_norm: a.max_grad_norm,
         backend: a.backend,
         threads: a.threads,
+        ikd: !a.fkd_only,
         progress: !a.quiet,
     };
     tcfg.validate()?;
@@ -144,30 +150,45 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))
     };
     write("fkd_weights.json", serde_json::to_string(&t.fkd)?)?;
-    write("ikd_weights.json", serde_json::to_string(&t.ikd)?)?;
+    match &t.ikd {
+        Some(ikd) => write("ikd_weights.json", serde_json::to_string(ikd)?)?,
+        None => {
+            // No IKD from this run: an earlier run's files must not pass for its.
+            for stale in ["ikd_weights.json", "ikd.onnx"] {
+                let p = a.out.join(stale);
+                if p.exists() {
+                    std::fs::remove_file(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+                }
+            }
+        }
+    }
     write("summary.json", serde_json::to_string_pretty(&t.summary)?)?;
-    let (f, i) = export_trained(&a.out, &t.fkd, &t.ikd, &serde_json::to_value(&t.summary)?)?;
+    let (f, i) = export_trained(&a.out, &t.fkd, t.ikd.as_ref(), &serde_json::to_value(&t.summary)?)?;
     report(&t.summary);
-    eprintln!(
-        "fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json, {} and {}",
-        a.out.display(),
-        f.display(),
-        i.display()
-    );
+    match i {
+        Some(i) => eprintln!(
+            "fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json, {} and {}",
+            a.out.display(),
+            f.display(),
+            i.display()
+        ),
+        None => eprintln!(
+            "fkd-train: wrote {}/{{fkd_weights,summary}}.json and {} (--fkd-only: no IKD)",
+            a.out.display(),
+            f.display()
+        ),
+    }
     Ok(())
 }
 
 fn report(s: &TrainSummary) {
+    let ikd = match &s.ikd {
+        Some(i) => format!("IKD {:.0} s, final loss {:.5} / {:.5}", i.seconds, i.final_train_loss, i.final_val_loss),
+        None => "no IKD (--fkd-only)".into(),
+    };
     eprintln!(
-        "fkd-train: FKD {:.0} s ({:.0} samples/s), final loss train {:.5} / validation {:.5}; IKD {:.0} s, final \
-         loss {:.5} / {:.5}",
-        s.fkd.seconds,
-        s.fkd.samples_per_s,
-        s.fkd.final_train_loss,
-        s.fkd.final_val_loss,
-        s.ikd.seconds,
-        s.ikd.final_train_loss,
-        s.ikd.final_val_loss
+        "fkd-train: FKD {:.0} s ({:.0} samples/s), final loss train {:.5} / validation {:.5}; {ikd}",
+        s.fkd.seconds, s.fkd.samples_per_s, s.fkd.final_train_loss, s.fkd.final_val_loss,
     );
     eprintln!(
         "fkd-train: FKD gradient norm median {:.2}, max {:.3e}, {:.1} % of the steps clipped",
