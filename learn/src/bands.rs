@@ -20,7 +20,7 @@ pub struct HorizonError {
 /// Open-loop validation errors of the FKD and of the kinematic bicycle, for one speed band.
 #[derive(Debug, Clone, Serialize)]
 pub struct BandErrors {
-    /// `"all"`, `"< 1.5 m/s"`, `"1.5-2.5 m/s"`, `"> 2.5 m/s"` (speed over ground at t_a).
+    /// One of [`BANDS`].
     pub band: String,
     pub windows: usize,
     pub fkd: Vec<HorizonError>,
@@ -58,7 +58,7 @@ pub(crate) fn horizon_errors(pos: &[Vec<f64>], head: &[Vec<f64>]) -> Vec<Horizon
         .collect()
 }
 
-/// The speed bands of the evaluation (speed over ground at t_a).
+/// The speed bands of the evaluation (speed over ground at t_a; reversing windows are in [`REVERSING`]).
 pub fn speed_band(v: f64) -> usize {
     if v < 1.5 {
         1
@@ -75,11 +75,57 @@ pub fn lateral_band(a: f64) -> usize {
     4 + crate::dataset::lateral_class(a)
 }
 
-/// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3, then [`lateral_band`]'s 4, 5, 6. A
-/// window is in "all", one speed band and one lateral-acceleration band.
-pub const BANDS: [&str; 7] = ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s", "< 4 m/s²", "4-7 m/s²", "> 7 m/s²"];
+/// Names of the bands: 0 = all windows, then [`speed_band`]'s 1, 2, 3, then [`lateral_band`]'s 4, 5, 6, then
+/// [`REVERSING`] (7). A window is in "all", one speed band or "reversing", and one lateral-acceleration band.
+pub const BANDS: [&str; 8] =
+    ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s", "< 4 m/s²", "4-7 m/s²", "> 7 m/s²", "reversing"];
 
-/// The bands window `w` counts in: all, its speed band, its lateral-acceleration band.
+/// The band of windows whose car drives backwards (forward speed below [`REVERSING_MPS`]) at t_a or within the
+/// first second after it, instead of their speed band: the connector plans reverse manoeuvres, so a model
+/// that never saw reversing shows here.
+pub const REVERSING: usize = 7;
+
+/// Forward speed below which a window counts as [`REVERSING`] [m/s].
+pub const REVERSING_MPS: f64 = -0.2;
+
+/// The bands window `w` counts in: all, its speed band (or [`REVERSING`]), its lateral-acceleration band.
 pub fn bands_of(w: &Window, tau_s: f64) -> [usize; 3] {
-    [0, speed_band(w.speed()), lateral_band(w.lateral_accel(tau_s))]
+    let n = ((1.0 / tau_s).round() as usize).clamp(1, w.future.len());
+    let last = &w.history[w.history.len() - 1];
+    let reversing = last.vx < REVERSING_MPS || w.future[..n].iter().any(|s| s.vx < REVERSING_MPS);
+    let speed = if reversing { REVERSING } else { speed_band(w.speed()) };
+    [0, speed, lateral_band(w.lateral_accel(tau_s))]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dataset::HORIZON;
+    use crate::model::HISTORY;
+    use fkd_common::{Control, State};
+
+    fn window(v_now: f64, v_future: impl Fn(usize) -> f64) -> Window {
+        let s = |vx| State { vx, ..Default::default() };
+        Window {
+            history: [s(v_now); HISTORY],
+            past: [Control::default(); HISTORY],
+            controls: [Control::default(); HORIZON],
+            future: std::array::from_fn(|i| s(v_future(i))),
+        }
+    }
+
+    #[test]
+    fn reversing_windows_leave_their_speed_band() {
+        let tau = 0.05;
+        // Forward at 2 m/s throughout: its speed band.
+        assert_eq!(bands_of(&window(2.0, |_| 2.0), tau)[1], 2);
+        // Reversing at t_a, or braking into reverse within the first second: reversing.
+        assert_eq!(bands_of(&window(-0.5, |_| -0.5), tau)[1], REVERSING);
+        assert_eq!(bands_of(&window(1.0, |i| 1.0 - 0.1 * i as f64), tau)[1], REVERSING);
+        // Into reverse only after the first second (i >= 20): still its speed band; slow creeping back is not
+        // reversing either.
+        assert_eq!(bands_of(&window(1.0, |i| if i < 25 { 1.0 } else { -1.0 }), tau)[1], 1);
+        assert_eq!(bands_of(&window(-0.1, |_| -0.1), tau)[1], 1);
+        assert_eq!(BANDS[REVERSING], "reversing");
+    }
 }

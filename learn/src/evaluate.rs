@@ -179,8 +179,9 @@ mod tests {
         let mut cv = ConstantVelocity { tau_s: tau };
         let e = evaluate(&ds, &mut [&mut bicycle, &mut cv], 7).unwrap();
         assert_eq!(e.bands[0].windows, ds.val_windows.len());
-        assert_eq!(e.bands[1..4].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len(), "speed bands");
-        assert_eq!(e.bands[4..].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len(), "lateral bands");
+        let speed_or_reversing = e.bands[1..4].iter().chain(&e.bands[7..]).map(|b| b.windows).sum::<usize>();
+        assert_eq!(speed_or_reversing, ds.val_windows.len(), "speed bands and reversing");
+        assert_eq!(e.bands[4..7].iter().map(|b| b.windows).sum::<usize>(), ds.val_windows.len(), "lateral bands");
         let all = &e.bands[0];
         for h in &all.models[0].horizons {
             assert!(h.pos_median_m < 1e-9 && h.heading_median_rad < 1e-9, "{h:?}");

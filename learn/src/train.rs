@@ -1389,7 +1389,11 @@ mod tests {
         a.fkd.validate().unwrap();
         ikd.validate().unwrap();
         assert_eq!((a.fkd.inputs(), a.fkd.outputs(), ikd.inputs(), ikd.outputs()), (80, 60, 120, 20));
-        assert_eq!(a.summary.validation.len(), BANDS.len(), "all, 3 speed bands, 3 lateral-acceleration bands");
+        assert_eq!(
+            a.summary.validation.len(),
+            BANDS.len(),
+            "all, 3 speed bands, 3 lateral-acceleration bands, reversing"
+        );
         assert_eq!(a.summary.validation[0].windows, ds.counts.val_windows);
 
         let b = train(&ds, &cfg).unwrap();

@@ -429,7 +429,8 @@ mod tests {
         // A left U-turn of about 7.9 m at <= 6 m/s with soft acceleration limits: a few seconds.
         let t = plan.controls.len() as f64 * 0.05;
         assert!((2.0..=5.0).contains(&t), "horizon {t} s");
-        assert!(plan.cost.is_finite() && plan.cost > (0.1 * t).powi(2) - 1e-9);
+        let alpha = OptimizerConfig::defaults().connect.alpha;
+        assert!(plan.cost.is_finite() && plan.cost > (alpha * t).powi(2) - 1e-9);
     }
 
     proptest! {

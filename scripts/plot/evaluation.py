@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """Plots fkd-evaluate's evaluation.json: median open-loop position and heading error against the horizon,
-one column per speed band, one line per model.
+one column per band with windows (a band without any, e.g. reversing in data that never reverses, is left out),
+one line per model.
 
 usage: .venv/bin/python3 scripts/plot/evaluation.py DIR/evaluation.json OUT.png
 """
@@ -19,7 +20,9 @@ def main(argv):
         return 2 if len(argv) != 2 else 0
     with open(argv[1]) as f:
         e = json.load(f)
-    bands = e["bands"]
+    bands = [b for b in e["bands"] if b["windows"] > 0]
+    if not bands:
+        sys.exit(f"{argv[1]}: no band has any window (nothing to plot)")
     fig, axes = plt.subplots(2, len(bands), figsize=(4 * len(bands), 6.5), sharex=True, squeeze=False)
     for j, b in enumerate(bands):
         for m in b["models"]:

@@ -66,7 +66,10 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     }
     let v = s["validation"].as_array().unwrap();
     let bands: Vec<&str> = v.iter().map(|b| b["band"].as_str().unwrap()).collect();
-    assert_eq!(bands, ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s", "< 4 m/s²", "4-7 m/s²", "> 7 m/s²"]);
+    assert_eq!(
+        bands,
+        ["all", "< 1.5 m/s", "1.5-2.5 m/s", "> 2.5 m/s", "< 4 m/s²", "4-7 m/s²", "> 7 m/s²", "reversing"]
+    );
     let share: f64 = d["lateral_share"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).sum();
     assert!((share - 1.0).abs() < 1e-9, "the lateral-acceleration shares of the data add up to 1: {d}");
     let h = v[0]["fkd"].as_array().unwrap();

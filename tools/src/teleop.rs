@@ -29,6 +29,9 @@ pub struct RandomConfig {
     pub segment_min_s: f64,
     pub segment_max_s: f64,
     pub stop_probability: f64,
+    /// Chance a segment's speed target is in reverse, uniform in `[-reverse_max_mps, -0.3]` (after the stop draw).
+    pub reverse_probability: f64,
+    pub reverse_max_mps: f64,
     pub accel_min_mps2: f64,
     pub accel_max_mps2: f64,
     pub lat_accel_max_mps2: f64,
@@ -94,6 +97,18 @@ impl TeleopConfig {
             r.stop_probability,
             (0.0..=1.0).contains(&r.stop_probability),
             "a probability in [0, 1]",
+        )?;
+        check(
+            "teleop.random.reverse_probability",
+            r.reverse_probability,
+            (0.0..=1.0).contains(&r.reverse_probability),
+            "a probability in [0, 1]",
+        )?;
+        check(
+            "teleop.random.reverse_max_mps",
+            r.reverse_max_mps,
+            r.reverse_max_mps >= 0.3 || r.reverse_probability == 0.0,
+            "at least 0.3 (the lowest random reverse speed) when reverse_probability > 0",
         )?;
         check("teleop.random.accel_min_mps2", r.accel_min_mps2, r.accel_min_mps2 > 0.0, positive)?;
         check(
@@ -178,16 +193,26 @@ impl RandomPolicy {
         self.segment_left_s -= dt;
         if self.segment_left_s <= 0.0 {
             self.segment_left_s = self.rng.random_range(c.segment_min_s..=c.segment_max_s);
-            self.v_target =
-                if self.rng.random_bool(c.stop_probability) { 0.0 } else { self.rng.random_range(0.3..=c.v_max_mps) };
+            // The reverse draw only where reverse is asked for, so a configuration without it drives exactly as before.
+            self.v_target = if self.rng.random_bool(c.stop_probability) {
+                0.0
+            } else if c.reverse_probability > 0.0 && self.rng.random_bool(c.reverse_probability) {
+                -self.rng.random_range(0.3..=c.reverse_max_mps)
+            } else {
+                self.rng.random_range(0.3..=c.v_max_mps)
+            };
             self.accel = self.rng.random_range(c.accel_min_mps2..=c.accel_max_mps2);
             // Curvature targets spread over the whole allowed range (squared to favour gentle turns a bit).
             let u: f64 = self.rng.random_range(-1.0..=1.0);
             self.kappa_target = u * u.abs().sqrt();
         }
 
-        // Arena: look ahead along the heading.
-        let ahead = c.lookahead_s * s.vx.max(self.v).max(0.5);
+        // Arena: look ahead along the heading (behind the car while it reverses).
+        let ahead = if self.v < 0.0 {
+            c.lookahead_s * s.vx.min(self.v).min(-0.5)
+        } else {
+            c.lookahead_s * s.vx.max(self.v).max(0.5)
+        };
         let (sn, cs) = s.theta.sin_cos();
         let (ax, ay) = (s.x + ahead * cs, s.y + ahead * sn);
         let inside = |x: f64, y: f64, m: f64| {
@@ -207,7 +232,7 @@ impl RandomPolicy {
             let k = self.kappa_limit(v);
             (v, (2.0 * heading_err).clamp(-k, k))
         } else {
-            (self.v_target, self.kappa_target * self.kappa_limit(self.v_target.max(self.v)))
+            (self.v_target, self.kappa_target * self.kappa_limit(self.v_target.abs().max(self.v.abs())))
         };
         let dv = self.accel * dt;
         self.v += (v_goal - self.v).clamp(-dv, dv);
@@ -357,6 +382,7 @@ mod tests {
     #[test]
     fn covers_speeds_steering_and_braking_and_stays_in_the_arena() {
         let (cfg, cal) = setup();
+        let cfg = RandomConfig { reverse_probability: 0.1, ..cfg };
         let mut p = RandomPolicy::new(cfg, &cal);
         let run = drive(&mut p, 1800.0);
         let vmax = run.iter().map(|(_, c)| c.v).fold(0.0, f64::max);
@@ -373,10 +399,19 @@ mod tests {
             let n = run.iter().filter(|(_, c)| c.v >= band.0 && c.v < band.1).count();
             assert!(n > run.len() / 50, "band {band:?}: {n} periods");
         }
+        // Reversing (the connector plans reverse manoeuvres): some of the time, never faster than asked.
+        let reversing = run.iter().filter(|(_, c)| c.v < -0.2).count() as f64 / run.len() as f64;
+        assert!((0.01..0.2).contains(&reversing), "reversing {:.1} % of the time", 100.0 * reversing);
+        let vmin = run.iter().map(|(_, c)| c.v).fold(0.0, f64::min);
+        assert!(vmin >= -cfg.reverse_max_mps - 1e-9 && vmin < -0.5 * cfg.reverse_max_mps, "min speed {vmin}");
         for (s, _) in &run {
             assert!(s.x.abs() < cfg.arena_half_x && s.y.abs() < cfg.arena_half_y, "left the arena at {s:?}");
         }
         assert!(p.returns() > 10);
+        // Without reverse (the default): never below zero.
+        let (fwd, _) = setup();
+        assert_eq!(fwd.reverse_probability, 0.0);
+        assert!(drive(&mut RandomPolicy::new(fwd, &cal), 600.0).iter().all(|(_, c)| c.v >= 0.0));
     }
 
     #[test]
