@@ -90,9 +90,8 @@ pub const REVERSING_MPS: f64 = -0.2;
 
 /// The bands window `w` counts in: all, its speed band (or [`REVERSING`]), its lateral-acceleration band.
 pub fn bands_of(w: &Window, tau_s: f64) -> [usize; 3] {
-    let n = ((1.0 / tau_s).round() as usize).clamp(1, w.future.len());
-    let last = &w.history[w.history.len() - 1];
-    let reversing = last.vx < REVERSING_MPS || w.future[..n].iter().any(|s| s.vx < REVERSING_MPS);
+    let now = &w.history[w.history.len() - 1];
+    let reversing = now.vx < REVERSING_MPS || w.first_second(tau_s).iter().any(|s| s.vx < REVERSING_MPS);
     let speed = if reversing { REVERSING } else { speed_band(w.speed()) };
     [0, speed, lateral_band(w.lateral_accel(tau_s))]
 }

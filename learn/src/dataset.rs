@@ -119,8 +119,13 @@ impl Window {
     /// times yaw rate, `|v ω|`, the centripetal acceleration of the path driven; windows at `tau_s`) [m/s²]: how near the tires'
     /// limit the 1 s the model is judged on takes the car.
     pub fn lateral_accel(&self, tau_s: f64) -> f64 {
+        self.first_second(tau_s).iter().map(|s| (s.vx.hypot(s.vy) * s.omega).abs()).fold(0.0, f64::max)
+    }
+
+    /// The true states of the first second after `t_a` (at least one; windows at `tau_s`).
+    pub fn first_second(&self, tau_s: f64) -> &[State] {
         let n = ((1.0 / tau_s).round() as usize).clamp(1, self.future.len());
-        self.future[..n].iter().map(|s| (s.vx.hypot(s.vy) * s.omega).abs()).fold(0.0, f64::max)
+        &self.future[..n]
     }
 }
 
