@@ -19,7 +19,9 @@ bicycle and constant velocity on validation trajectories",
 `dataset_config` metadata, so the validation trajectories are the ones training never saw), rolls each \
 validation window's 3 s of executed controls out from its history through every model (the ForwardModel the \
 optimizer uses), and writes DIR/evaluation.json and DIR/evaluation.md (median position and heading errors per \
-band and horizon). `scripts/plot_evaluation.py` draws the PNG."
+band and horizon, and the signed errors in the true car's frame: along its heading, + = the model expects more \
+speed; towards the outside of the turn, + = a wider turn than the car drove, e.g. a model cautious about grip). \
+`scripts/plot_evaluation.py` draws the PNG."
 )]
 struct Args {
     /// The FKD model (ONNX, the optim-fkd/fkd-v1 contract).
