@@ -183,19 +183,24 @@ pub fn evaluate(ds: &Dataset, models: &mut [&mut dyn ForwardModel], batch: usize
     })
 }
 
+/// The head of a Markdown table: the leading columns, then one `H s: cell` column per horizon, right-aligned.
+fn table_head(columns: &str, aligns: &str, horizons_s: &[f64], cell: &str) -> String {
+    let mut s = format!("| {columns} |");
+    for h in horizons_s {
+        s += &format!(" {h} s: {cell} |");
+    }
+    s += &format!("\n|{aligns}|");
+    for _ in horizons_s {
+        s += "---:|";
+    }
+    s + "\n"
+}
+
 impl Evaluation {
     /// A Markdown table: one row per band and model, median position error (and median heading error) per
     /// horizon.
     pub fn markdown(&self) -> String {
-        let mut s = String::from("| band | windows | model |");
-        for h in &self.horizons_s {
-            s += &format!(" {h} s: pos m (heading rad) |");
-        }
-        s += "\n|---|---:|---|";
-        for _ in &self.horizons_s {
-            s += "---:|";
-        }
-        s += "\n";
+        let mut s = table_head("band | windows | model", "---|---:|---", &self.horizons_s, "pos m (heading rad)");
         for b in &self.bands {
             for m in &b.models {
                 s += &format!("| {} | {} | {} |", b.band, b.windows, m.model);
@@ -207,15 +212,8 @@ impl Evaluation {
         }
         s += "\nSigned errors (median m), in the true car's frame: along its heading (+ ahead: the model expects more \
               speed) / towards the outside of the turn (+ wide: a wider turn than the car drove; windows that turned \
-              more than 0.1 rad, their count in brackets).\n\n| band | model |";
-        for h in &self.horizons_s {
-            s += &format!(" {h} s: along / outward |");
-        }
-        s += "\n|---|---|";
-        for _ in &self.horizons_s {
-            s += "---:|";
-        }
-        s += "\n";
+              more than 0.1 rad, their count in brackets).\n\n";
+        s += &table_head("band | model", "---|---", &self.horizons_s, "along / outward");
         for b in self.bands.iter().filter(|b| b.windows > 0) {
             for m in &b.models {
                 s += &format!("| {} | {} |", b.band, m.model);

@@ -539,6 +539,7 @@ pub fn training_metadata(summary: &serde_json::Value, model: &str) -> Vec<(Strin
     } else {
         put("validation_rmse_v", summary.get("ikd_val_rmse_v"));
         put("validation_rmse_omega", summary.get("ikd_val_rmse_omega"));
+        put("candidates_val_loss", summary.get("ikd_candidates_val_loss"));
     }
     m
 }

@@ -100,6 +100,10 @@ pub struct TrainConfig {
     /// Also train the IKD baseline on the same batches (false: the FKD only, e.g. for the models of on-policy
     /// rounds, which only drive; the FKD's weights do not depend on it).
     pub ikd: bool,
+    /// IKDs trained from as many initializations (seeds `seed + 1`, `seed + 2`, ...) on the same batches; the
+    /// one with the lowest validation loss is kept (1: one IKD, the paper's). The paper's IKD is a fragile
+    /// baseline in closed loop from one initialization to the next (docs/training.md "The IKD baseline").
+    pub ikd_candidates: usize,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -121,6 +125,7 @@ impl Default for TrainConfig {
             backend: Backend::Native,
             threads: None,
             ikd: true,
+            ikd_candidates: 1,
             progress: false,
         }
     }
@@ -133,6 +138,9 @@ impl TrainConfig {
                 "hidden {}, layers {}, epochs {} and batch {} must all be at least 1",
                 self.hidden, self.layers, self.epochs, self.batch
             )));
+        }
+        if self.ikd_candidates == 0 {
+            return Err(TrainError::Config("ikd_candidates 0: expected at least 1".into()));
         }
         if !(self.max_grad_norm.is_finite() && self.max_grad_norm >= 0.0) {
             return Err(TrainError::Config(format!(
@@ -587,6 +595,9 @@ pub struct TrainSummary {
     /// IKD on the validation windows: RMS error of the predicted controls (v [m/s], omega [rad/s]).
     pub ikd_val_rmse_v: Option<f64>,
     pub ikd_val_rmse_omega: Option<f64>,
+    /// The final validation loss of every IKD candidate ([`TrainConfig::ikd_candidates`]), in seed order; the
+    /// kept one is the lowest (empty without the IKD).
+    pub ikd_candidates_val_loss: Vec<f64>,
     /// FKD (recurrent, open loop over 3 s) and the bicycle `KinematicBicycle::new(tau, 0.324, 0.499)` on the
     /// validation windows, at 0.5 / 1 / 2 / 3 s.
     pub validation: Vec<BandErrors>,
@@ -659,6 +670,7 @@ fn fmt_s(s: f64) -> String {
 /// Which model a training loop trains (the native step's enum: one for both backends).
 use crate::native::Task as Kind;
 
+#[derive(Clone)]
 struct Loss {
     kind: Kind,
     /// FKD: 1 / the loss scale per rollout column; IKD: 1 / out_std.
@@ -996,33 +1008,43 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         Backend::Candle => candle_core::utils::get_num_threads(),
     };
     let fkd_init = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
-    let ikd_init = Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm, cfg.seed.wrapping_add(1))?;
-    let (fkd_net, fkd_summary, ikd_trained) = match cfg.backend {
+    let ikd_init = |k: usize| {
+        Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm.clone(), cfg.seed.wrapping_add(1 + k as u64))
+    };
+    let fkd_summary;
+    let fkd_net = match cfg.backend {
         Backend::Candle => {
             let mut fl = CandleLearner::new(fkd_init, fkd_loss, cfg.lr)?;
-            let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            let ikd = if cfg.ikd {
-                let mut il = CandleLearner::new(ikd_init, ikd_loss, cfg.lr)?;
-                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-                Some((il.net, is))
-            } else {
-                None
-            };
-            (fl.net, fs, ikd)
+            fkd_summary = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
+            fl.net
         }
         Backend::Native => {
             let mut fl = NativeLearner::new(&fkd_init.export()?, Kind::Fkd, cfg.batch, threads);
-            let fs = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            let ikd = if cfg.ikd {
-                let mut il = NativeLearner::new(&ikd_init.export()?, Kind::Ikd, cfg.batch, threads);
-                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-                Some((Trainable::from_weights(&il.weights())?, is))
-            } else {
-                None
-            };
-            (Trainable::from_weights(&fl.weights())?, fs, ikd)
+            fkd_summary = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
+            Trainable::from_weights(&fl.weights())?
         }
     };
+    // The IKD candidates one after the other, the best kept.
+    let mut ikd_trained: Option<(Trainable, ModelSummary)> = None;
+    let mut ikd_candidates_val_loss = Vec::new();
+    for k in 0..if cfg.ikd { cfg.ikd_candidates } else { 0 } {
+        let (net, summary) = match cfg.backend {
+            Backend::Candle => {
+                let mut il = CandleLearner::new(ikd_init(k)?, ikd_loss.clone(), cfg.lr)?;
+                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+                (il.net, is)
+            }
+            Backend::Native => {
+                let mut il = NativeLearner::new(&ikd_init(k)?.export()?, Kind::Ikd, cfg.batch, threads);
+                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
+                (Trainable::from_weights(&il.weights())?, is)
+            }
+        };
+        ikd_candidates_val_loss.push(summary.final_val_loss as f64);
+        if ikd_trained.as_ref().map_or(true, |(_, best)| summary.final_val_loss < best.final_val_loss) {
+            ikd_trained = Some((net, summary));
+        }
+    }
 
     let fkd = fkd_net.export()?;
     let validation = evaluate(ds, &fkd_net.mlp_detached()?, &val)?;
@@ -1039,6 +1061,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         ikd: ikd_summary,
         ikd_val_rmse_v: rmse.map(|r| r.0),
         ikd_val_rmse_omega: rmse.map(|r| r.1),
+        ikd_candidates_val_loss,
         validation,
         seconds: t_start.elapsed().as_secs_f64(),
     };
@@ -1376,6 +1399,7 @@ mod tests {
             backend: Backend::Native,
             threads: None,
             ikd: true,
+            ikd_candidates: 1,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
@@ -1403,6 +1427,19 @@ mod tests {
         let f = train(&ds, &TrainConfig { ikd: false, ..cfg.clone() }).unwrap();
         assert!(f.ikd.is_none() && f.summary.ikd.is_none() && f.summary.ikd_val_rmse_v.is_none());
         assert_eq!(a.fkd, f.fkd, "the FKD does not depend on whether the IKD is trained");
+        assert!(f.summary.ikd_candidates_val_loss.is_empty());
+        // Three IKD candidates: the first is the single run's IKD, the kept one the lowest validation loss;
+        // the FKD is unchanged.
+        let k = train(&ds, &TrainConfig { ikd_candidates: 3, ..cfg.clone() }).unwrap();
+        let losses = &k.summary.ikd_candidates_val_loss;
+        assert_eq!(losses.len(), 3);
+        assert_eq!(losses[0], ikd_summary.final_val_loss as f64, "candidate 0 is the single run's IKD");
+        assert!(losses[1] != losses[0] && losses[2] != losses[1], "other initializations: {losses:?}");
+        let best = losses.iter().cloned().fold(f64::INFINITY, f64::min);
+        assert_eq!(k.summary.ikd.as_ref().unwrap().final_val_loss as f64, best, "{losses:?}");
+        assert_eq!(k.fkd, a.fkd, "the FKD does not depend on the IKD candidates");
+        assert_eq!(a.summary.ikd_candidates_val_loss, vec![ikd_summary.final_val_loss as f64]);
+        assert!(train(&ds, &TrainConfig { ikd_candidates: 0, ..cfg.clone() }).is_err(), "0 candidates");
         let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg }).unwrap();
         assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
     }
@@ -1449,6 +1486,7 @@ mod tests {
             backend: Backend::Native,
             threads: None,
             ikd: true,
+            ikd_candidates: 1,
             progress: false,
         };
         let v1 = train(&ds, &cfg).unwrap();

@@ -82,6 +82,11 @@ struct Args {
     /// the time (about a sixth), e.g. for the models of on-policy rounds, which only drive.
     #[arg(long)]
     fkd_only: bool,
+    /// Train the IKD from this many initializations on the same batches and keep the one with the lowest
+    /// validation loss (1: the paper's single IKD); each costs the IKD's share of the time again. The paper's
+    /// IKD is a fragile baseline in closed loop from one initialization to the next (docs/training.md).
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    ikd_candidates: usize,
     /// No progress line on stderr.
     #[arg(long)]
     quiet: bool,
@@ -121,6 +126,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         backend: a.backend,
         threads: a.threads,
         ikd: !a.fkd_only,
+        ikd_candidates: a.ikd_candidates,
         progress: !a.quiet,
     };
     tcfg.validate()?;
@@ -183,6 +189,14 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
 
 fn report(s: &TrainSummary) {
     let ikd = match &s.ikd {
+        Some(i) if s.ikd_candidates_val_loss.len() > 1 => format!(
+            "IKD {:.0} s, final loss {:.5} / {:.5} (the lowest validation loss of {} candidates: {})",
+            i.seconds,
+            i.final_train_loss,
+            i.final_val_loss,
+            s.ikd_candidates_val_loss.len(),
+            s.ikd_candidates_val_loss.iter().map(|l| format!("{l:.5}")).collect::<Vec<_>>().join(", ")
+        ),
         Some(i) => format!("IKD {:.0} s, final loss {:.5} / {:.5}", i.seconds, i.final_train_loss, i.final_val_loss),
         None => "no IKD (--fkd-only)".into(),
     };
