@@ -51,8 +51,8 @@ pub fn signed_offset(p: &State, q: &State, theta_a: f64) -> (f64, Option<f64>) {
     let (dx, dy) = (p.x - q.x, p.y - q.y);
     let (c, s) = (q.theta.cos(), q.theta.sin());
     let (along, left) = (dx * c + dy * s, -dx * s + dy * c);
-    let turn = q.theta - theta_a; // theta is continuous in the data set
-                                  // Turning left (turn > 0), the outside is to the right.
+    // theta is continuous in the data set. Turning left (turn > 0), the outside is to the right.
+    let turn = q.theta - theta_a;
     (along, (turn.abs() > TURNING_RAD).then(|| -left * turn.signum()))
 }
 
@@ -210,9 +210,11 @@ impl Evaluation {
                 s += "\n";
             }
         }
-        s += "\nSigned errors (median m), in the true car's frame: along its heading (+ ahead: the model expects more \
-              speed) / towards the outside of the turn (+ wide: a wider turn than the car drove; windows that turned \
-              more than 0.1 rad, their count in brackets).\n\n";
+        s += &format!(
+            "\nSigned errors (median m), in the true car's frame: along its heading (+ ahead: the model expects more \
+             speed) / towards the outside of the turn (+ wide: a wider turn than the car drove; windows that turned \
+             more than {TURNING_RAD} rad, their count in brackets).\n\n"
+        );
         s += &table_head("band | model", "---|---", &self.horizons_s, "along / outward");
         for b in self.bands.iter().filter(|b| b.windows > 0) {
             for m in &b.models {

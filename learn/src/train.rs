@@ -1011,35 +1011,12 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     let ikd_init = |k: usize| {
         Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm.clone(), cfg.seed.wrapping_add(1 + k as u64))
     };
-    let fkd_summary;
-    let fkd_net = match cfg.backend {
-        Backend::Candle => {
-            let mut fl = CandleLearner::new(fkd_init, fkd_loss, cfg.lr)?;
-            fkd_summary = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            fl.net
-        }
-        Backend::Native => {
-            let mut fl = NativeLearner::new(&fkd_init.export()?, Kind::Fkd, cfg.batch, threads);
-            fkd_summary = train_one(Kind::Fkd, ds, &val, &mut fl, cfg)?;
-            Trainable::from_weights(&fl.weights())?
-        }
-    };
+    let (fkd_net, fkd_summary) = train_net(fkd_init, fkd_loss, ds, &val, cfg, threads)?;
     // The IKD candidates one after the other, the best kept.
     let mut ikd_trained: Option<(Trainable, ModelSummary)> = None;
     let mut ikd_candidates_val_loss = Vec::new();
     for k in 0..if cfg.ikd { cfg.ikd_candidates } else { 0 } {
-        let (net, summary) = match cfg.backend {
-            Backend::Candle => {
-                let mut il = CandleLearner::new(ikd_init(k)?, ikd_loss.clone(), cfg.lr)?;
-                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-                (il.net, is)
-            }
-            Backend::Native => {
-                let mut il = NativeLearner::new(&ikd_init(k)?.export()?, Kind::Ikd, cfg.batch, threads);
-                let is = train_one(Kind::Ikd, ds, &val, &mut il, cfg)?;
-                (Trainable::from_weights(&il.weights())?, is)
-            }
-        };
+        let (net, summary) = train_net(ikd_init(k)?, ikd_loss.clone(), ds, &val, cfg, threads)?;
         ikd_candidates_val_loss.push(summary.final_val_loss as f64);
         if ikd_trained.as_ref().map_or(true, |(_, best)| summary.final_val_loss < best.final_val_loss) {
             ikd_trained = Some((net, summary));
@@ -1066,6 +1043,31 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         seconds: t_start.elapsed().as_secs_f64(),
     };
     Ok(Trained { fkd, ikd, summary })
+}
+
+/// Trains one network from `init` on `cfg.backend` (the FKD, or one IKD candidate: `loss.kind` says which):
+/// the trained network and its summary.
+fn train_net(
+    init: Trainable,
+    loss: Loss,
+    ds: &Dataset,
+    val: &ValSet,
+    cfg: &TrainConfig,
+    threads: usize,
+) -> Result<(Trainable, ModelSummary)> {
+    let kind = loss.kind;
+    match cfg.backend {
+        Backend::Candle => {
+            let mut l = CandleLearner::new(init, loss, cfg.lr)?;
+            let s = train_one(kind, ds, val, &mut l, cfg)?;
+            Ok((l.net, s))
+        }
+        Backend::Native => {
+            let mut l = NativeLearner::new(&init.export()?, kind, cfg.batch, threads);
+            let s = train_one(kind, ds, val, &mut l, cfg)?;
+            Ok((Trainable::from_weights(&l.weights())?, s))
+        }
+    }
 }
 
 fn ikd_rmse(mlp: &Mlp, val: &ValSet, dev: &Device) -> Result<(f64, f64)> {

@@ -189,15 +189,16 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
 
 fn report(s: &TrainSummary) {
     let ikd = match &s.ikd {
-        Some(i) if s.ikd_candidates_val_loss.len() > 1 => format!(
-            "IKD {:.0} s, final loss {:.5} / {:.5} (the lowest validation loss of {} candidates: {})",
-            i.seconds,
-            i.final_train_loss,
-            i.final_val_loss,
-            s.ikd_candidates_val_loss.len(),
-            s.ikd_candidates_val_loss.iter().map(|l| format!("{l:.5}")).collect::<Vec<_>>().join(", ")
-        ),
-        Some(i) => format!("IKD {:.0} s, final loss {:.5} / {:.5}", i.seconds, i.final_train_loss, i.final_val_loss),
+        Some(i) => {
+            let mut t =
+                format!("IKD {:.0} s, final loss {:.5} / {:.5}", i.seconds, i.final_train_loss, i.final_val_loss);
+            let c = &s.ikd_candidates_val_loss;
+            if c.len() > 1 {
+                let losses = c.iter().map(|l| format!("{l:.5}")).collect::<Vec<_>>().join(", ");
+                t += &format!(" (the lowest validation loss of {} candidates: {losses})", c.len());
+            }
+            t
+        }
         None => "no IKD (--fkd-only)".into(),
     };
     eprintln!(
