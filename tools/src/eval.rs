@@ -165,6 +165,73 @@ pub fn fitness(runs: &[FollowRun], b: FitnessBounds) -> (bool, Vec<String>) {
     (why.is_empty() && !runs.is_empty(), why)
 }
 
+/// One updater lead (`[updater] epsilon_s`) tried by `fkd-eval lead`: the runs driven with it and their score.
+#[derive(Debug, Clone, Serialize)]
+pub struct LeadTrial {
+    /// The lead [s].
+    pub epsilon_s: f64,
+    /// [`lead_score`] of the runs: `None` when one of them did not complete its laps.
+    pub score_m: Option<f64>,
+    pub runs: Vec<FollowRun>,
+}
+
+/// A lead's score: the mean over the runs of each run's worst lap's Hausdorff distance [m]; `None` when there
+/// are no runs or one did not complete its laps (a lead that loses the path is never chosen).
+pub fn lead_score(runs: &[FollowRun]) -> Option<f64> {
+    if runs.is_empty() {
+        return None;
+    }
+    let mut sum = 0.0;
+    for r in runs {
+        sum += r.worst_hausdorff_m.filter(|h| r.status == "ok" && h.is_finite())?;
+    }
+    Some(sum / runs.len() as f64)
+}
+
+/// The lead to drive with, as an index into `trials` (lead [s], score): the lowest score, except that the
+/// configured lead `current_s`, when tried and eligible, is kept unless the best score is lower than its own by
+/// more than the fraction `margin` (a change of lead has to buy something). `None` when no lead is eligible.
+pub fn choose_lead(trials: &[(f64, Option<f64>)], current_s: f64, margin: f64) -> Option<usize> {
+    let (best, best_score) =
+        trials.iter().enumerate().filter_map(|(i, &(_, s))| s.map(|s| (i, s))).min_by(|a, b| a.1.total_cmp(&b.1))?;
+    let current = trials.iter().position(|&(e, s)| (e - current_s).abs() < 1e-9 && s.is_some());
+    match current {
+        Some(c) if trials[c].1.is_some_and(|s| s <= best_score * (1.0 + margin)) => Some(c),
+        _ => Some(best),
+    }
+}
+
+/// The Markdown table of a lead sweep: one row per lead, the chosen and the configured one marked.
+pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64) -> String {
+    let mut s = String::from(
+        "| lead ε [s] | mean worst-lap Hausdorff [m] | worst run [m] | steering HF max [rad/s] | runs completed | |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    for (i, t) in trials.iter().enumerate() {
+        let worst =
+            t.runs.iter().filter_map(|r| r.worst_hausdorff_m.filter(|_| r.status == "ok")).fold(f64::NAN, f64::max);
+        let hf = t.runs.iter().map(|r| r.outcome.steer_hf_rms_radps).fold(f64::NAN, f64::max);
+        let ok = t.runs.iter().filter(|r| r.status == "ok").count();
+        let mut mark = Vec::new();
+        if Some(i) == chosen {
+            mark.push("**chosen**");
+        }
+        if (t.epsilon_s - current_s).abs() < 1e-9 {
+            mark.push("configured");
+        }
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {ok} of {} | {} |\n",
+            t.epsilon_s,
+            t.score_m.map_or("-".into(), |v| format!("{v:.4}")),
+            f3(worst),
+            if hf.is_finite() { format!("{hf:.2}") } else { String::new() },
+            t.runs.len(),
+            mark.join(", ")
+        ));
+    }
+    s
+}
+
 /// Means over the laps of a run that succeeded.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct LapMeans {
@@ -723,5 +790,54 @@ mod tests {
         assert!(why[0].contains("a at 2.5 m/s") && why[0].contains("0.120 m > 0.100 m"), "{why:?}");
         assert!(why[1].contains("weaving") && why[2].contains("b at 2.5 m/s: failed"), "{why:?}");
         assert!(!fitness(&[], b).0, "no runs is not fit");
+    }
+
+    fn lead_run(status: &str, h: f64) -> FollowRun {
+        FollowRun {
+            controller: "optim-fkd".into(),
+            path: "p".into(),
+            path_file: String::new(),
+            speed_mps: 2.5,
+            laps_requested: 1,
+            laps_completed: usize::from(status == "ok"),
+            status: status.into(),
+            max_distance_m: h,
+            laps: Vec::new(),
+            mean: None,
+            worst_hausdorff_m: (status == "ok").then_some(h),
+            outcome: RunOutcome::default(),
+        }
+    }
+
+    #[test]
+    fn a_lead_is_scored_by_its_mean_worst_lap_and_disqualified_by_one_lost_run() {
+        let s = lead_score(&[lead_run("ok", 0.02), lead_run("ok", 0.04)]).unwrap();
+        assert!((s - 0.03).abs() < 1e-12, "{s}");
+        assert_eq!(lead_score(&[lead_run("ok", 0.02), lead_run("failed", 0.5)]), None);
+        assert_eq!(lead_score(&[]), None);
+    }
+
+    #[test]
+    fn the_configured_lead_is_kept_unless_another_is_clearly_better() {
+        let t = [(0.05, Some(0.0300)), (0.075, Some(0.0305)), (0.1, None)];
+        // 0.05 is better by 1.6 %, within a 2 % margin: keep the configured 0.075.
+        assert_eq!(choose_lead(&t, 0.075, 0.02), Some(1));
+        // Without the margin, or with 0.05 better by more, the best is chosen.
+        assert_eq!(choose_lead(&t, 0.075, 0.0), Some(0));
+        assert_eq!(choose_lead(&[(0.05, Some(0.020)), (0.075, Some(0.030))], 0.075, 0.02), Some(0));
+        // A configured lead that was not tried, or lost the path, does not count.
+        assert_eq!(choose_lead(&t, 0.0625, 0.02), Some(0));
+        assert_eq!(choose_lead(&t, 0.1, 0.5), Some(0));
+        assert_eq!(choose_lead(&[(0.05, None), (0.1, None)], 0.05, 0.02), None);
+        let md = lead_markdown(
+            &[
+                LeadTrial { epsilon_s: 0.05, score_m: Some(0.03), runs: vec![lead_run("ok", 0.03)] },
+                LeadTrial { epsilon_s: 0.1, score_m: None, runs: vec![lead_run("failed", 0.9)] },
+            ],
+            Some(0),
+            0.1,
+        );
+        assert!(md.contains("| 0.05 | 0.0300 | 0.030 |") && md.contains("1 of 1 | **chosen** |"), "{md}");
+        assert!(md.contains("| 0.1 | - |") && md.contains("0 of 1 | configured |"), "{md}");
     }
 }

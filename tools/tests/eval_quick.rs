@@ -134,3 +134,74 @@ fn quick_connect_reaches_the_goal() {
     assert!(std::fs::read_to_string(out.join("connect_summary.md")).unwrap().contains("time to goal"));
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_its_run() {
+    // fkd-eval lead with the bicycle optimizer (cheap) at three leads: a lead whose run does not complete is never
+    // chosen, the best score is unless the configured 0.075 s is within 2 % of it, and the chosen lead's
+    // override file drives that very run again.
+    let out = out_dir("lead");
+    let o = out.to_str().unwrap();
+    let common = ["--paths", "paths/rounded_rectangle.csv", "--speeds", "2.0", "--out", o];
+    let stdout =
+        eval(&[&["lead", "--controller", "optim-bicycle", "--leads", "0.025,0.075,0.1"][..], &common].concat());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("lead.json")).unwrap()).unwrap();
+    let trials = json["trials"].as_array().unwrap();
+    assert_eq!(trials.len(), 3);
+    assert_eq!(json["configured_epsilon_s"], 0.075);
+    let mut best: Option<(f64, f64)> = None;
+    for t in trials {
+        let runs = t["runs"].as_array().unwrap();
+        assert_eq!(runs.len(), 1);
+        let (e, ok) = (t["epsilon_s"].as_f64().unwrap(), runs[0]["status"] == "ok");
+        assert_eq!(t["score_m"].is_null(), !ok, "{e}: a lead is scored when its run completed");
+        if let Some(s) = t["score_m"].as_f64() {
+            assert_eq!(Some(s), runs[0]["worst_hausdorff_m"].as_f64());
+            best = Some(best.map_or((e, s), |b| if s < b.1 { (e, s) } else { b }));
+        }
+    }
+    let (best_e, best_s) = best.expect("the configured lead completes its lap");
+    let configured = trials[1]["score_m"].as_f64().unwrap();
+    let expect = if configured <= best_s * 1.02 { 0.075 } else { best_e };
+    let chosen = json["chosen_epsilon_s"].as_f64().unwrap();
+    assert_eq!(chosen, expect, "{json}");
+    assert!(String::from_utf8_lossy(&stdout.stdout).contains(&format!("lead {chosen} s")));
+    let toml_text = std::fs::read_to_string(out.join("lead.toml")).unwrap();
+    let t: toml::Value = toml::from_str(&toml_text).unwrap();
+    assert_eq!(t["updater"]["epsilon_s"].as_float(), Some(chosen), "{toml_text}");
+    let md = std::fs::read_to_string(out.join("lead.md")).unwrap();
+    assert!(md.contains("**chosen**") && md.contains("configured"), "{md}");
+    // The override file sets the lead: following with it gives the chosen trial's figure (lockstep, fixed latency).
+    let again = out.join("again");
+    let lead_toml = out.join("lead.toml");
+    eval(&[
+        "follow",
+        "--controllers",
+        "optim-bicycle",
+        "--config",
+        lead_toml.to_str().unwrap(),
+        "--paths",
+        "paths/rounded_rectangle.csv",
+        "--speeds",
+        "2.0",
+        "--laps",
+        "1",
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    let f: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(again.join("follow.json")).unwrap()).unwrap();
+    let trial = trials.iter().find(|t| t["epsilon_s"].as_f64() == Some(chosen)).unwrap();
+    assert_eq!(f["runs"][0]["worst_hausdorff_m"], trial["runs"][0]["worst_hausdorff_m"]);
+    // A lead outside [0, 1] s is refused by name.
+    let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
+        .current_dir(repo())
+        .args([&["lead", "--controller", "optim-bicycle", "--leads", "0.05,-0.1"][..], &common].concat())
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--leads: -0.1"), "{err}");
+    let _ = std::fs::remove_dir_all(&out);
+}

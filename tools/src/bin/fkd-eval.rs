@@ -1,8 +1,7 @@
 //! `fkd-eval`: the experiment harness. `follow`: every controller on every path at every speed for N laps;
-//! `connect`: the optimal-connectivity task. Both in lockstep simulated time, measured on the ground truth;
-//! JSON + CSV with every lap / run, and a Markdown summary.
+//! `connect`: the optimal-connectivity task; `lead`: the updater lead that drives a model best on a car. All in
+//! lockstep simulated time, measured on the ground truth; JSON + CSV with every lap / run, and a Markdown summary.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -11,9 +10,10 @@ use fkd_common::cli::{exit_on_error, parse_pose, SystemArgs};
 use fkd_common::config::ConfigFile;
 use fkd_tools::closed_loop::Controller;
 use fkd_tools::eval::{
-    connect_all, connect_csv, connect_markdown, fitness, follow_all, follow_laps_csv, follow_markdown, ConnectSpec,
-    FitnessBounds, FollowSpec,
+    choose_lead, connect_all, connect_csv, connect_markdown, fitness, follow_all, follow_laps_csv, follow_markdown,
+    lead_markdown, lead_score, ConnectSpec, FitnessBounds, FollowRun, FollowSpec, LeadTrial,
 };
+use fkd_updater::UpdaterConfig;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -38,6 +38,11 @@ enum Cmd {
     Follow(FollowArgs),
     /// Optimal connectivity: OUT/TAG.json, OUT/TAG.csv, OUT/TAG_summary.md, OUT/traces/TAG/CONTROLLER.csv.
     Connect(ConnectArgs),
+    /// The updater lead ([updater] epsilon_s) for a model on a car: one controller drives the paths at the
+    /// speeds once per lead; the lead with the lowest mean worst-lap Hausdorff distance (every run completed) is
+    /// written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. Exit status 3 when
+    /// no lead completes every run.
+    Lead(LeadArgs),
 }
 
 #[derive(Args, Debug)]
@@ -107,6 +112,30 @@ fn parse_laps_for(s: &str) -> Result<(String, usize), String> {
         return Err(format!("`{s}`: expected at least 1 lap"));
     }
     Ok((n.trim().to_string(), l))
+}
+
+#[derive(Args, Debug)]
+struct LeadArgs {
+    /// The controller that drives (its model from --fkd-model).
+    #[arg(long, default_value = "optim-fkd")]
+    controller: String,
+    /// Comma-separated path CSV files (seeded random paths, never the ones the model will be judged on).
+    #[arg(long, value_delimiter = ',', required = true)]
+    paths: Vec<PathBuf>,
+    /// Comma-separated desired speeds [m/s].
+    #[arg(long, value_delimiter = ',', default_value = "1.5,2.5")]
+    speeds: Vec<f64>,
+    #[arg(long, default_value_t = 1)]
+    laps: usize,
+    /// Comma-separated leads to try [s] (the executor runs at 20 Hz: steps of a quarter of its period).
+    #[arg(long, value_delimiter = ',', default_value = "0.0375,0.05,0.0625,0.075,0.0875,0.1,0.1125")]
+    leads: Vec<f64>,
+    /// The configured lead (from the configs) is kept unless another one's score is lower by more than this
+    /// fraction.
+    #[arg(long, default_value_t = 0.02)]
+    margin: f64,
+    #[command(flatten)]
+    common: Common,
 }
 
 #[derive(Args, Debug)]
@@ -185,7 +214,25 @@ fn run(cli: Cli) -> Res<()> {
     match cli.cmd {
         Cmd::Follow(a) => follow(a),
         Cmd::Connect(a) => connect(a),
+        Cmd::Lead(a) => lead(a),
     }
+}
+
+fn progress_line(n: usize, total: usize, r: &FollowRun) -> String {
+    let h = r.mean.map_or(String::new(), |m| format!(", Hausdorff {:.3} m", m.hausdorff_m));
+    format!(
+        "[{n}/{total}] {} {} {} m/s: {} ({}/{} laps{h}; solve p50 {:.2} ms; {:.1} s sim in {:.1} s){}",
+        r.path,
+        r.controller,
+        r.speed_mps,
+        r.status,
+        r.laps_completed,
+        r.laps_requested,
+        r.outcome.solve.p50_ms,
+        r.outcome.sim_seconds,
+        r.outcome.wall_seconds,
+        r.outcome.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
+    )
 }
 
 fn follow(a: FollowArgs) -> Res<()> {
@@ -215,22 +262,7 @@ fn follow(a: FollowArgs) -> Res<()> {
     let done = std::sync::atomic::AtomicUsize::new(0);
     let mut runs = follow_all(&cfg, &spec, &|r| {
         let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        let h = r.mean.map_or(String::new(), |m| format!(", Hausdorff {:.3} m", m.hausdorff_m));
-        let mut e = std::io::stderr().lock();
-        let _ = writeln!(
-            e,
-            "fkd-eval [{n}/{total}] {} {} {} m/s: {} ({}/{} laps{h}; solve p50 {:.2} ms; {:.1} s sim in {:.1} s){}",
-            r.path,
-            r.controller,
-            r.speed_mps,
-            r.status,
-            r.laps_completed,
-            r.laps_requested,
-            r.outcome.solve.p50_ms,
-            r.outcome.sim_seconds,
-            r.outcome.wall_seconds,
-            r.outcome.error.as_ref().map_or(String::new(), |e| format!(": {e}"))
-        );
+        eprintln!("fkd-eval {}", progress_line(n, total, r));
     })?;
     let wall_s = wall.elapsed().as_secs_f64();
     let out = &a.common.out;
@@ -287,6 +319,103 @@ fn follow(a: FollowArgs) -> Res<()> {
             std::process::exit(3);
         }
     }
+    Ok(())
+}
+
+fn lead(a: LeadArgs) -> Res<()> {
+    let cfg = setup(&a.common)?;
+    if a.laps == 0 {
+        return Err("--laps 0: expected at least 1".into());
+    }
+    if let Some(v) = a.speeds.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+        return Err(format!("--speeds: {v} is not a positive speed").into());
+    }
+    if let Some(e) = a.leads.iter().find(|e| !(e.is_finite() && (0.0..=1.0).contains(*e))) {
+        return Err(format!("--leads: {e} is not a lead in [0, 1] s").into());
+    }
+    if !(a.margin.is_finite() && a.margin >= 0.0) {
+        return Err(format!("--margin {}: expected a fraction >= 0", a.margin).into());
+    }
+    let current_s = cfg.section::<UpdaterConfig>("updater")?.epsilon_s;
+    let spec = FollowSpec {
+        controllers: controllers(std::slice::from_ref(&a.controller), &a.common)?,
+        paths: a.paths.clone(),
+        speeds: a.speeds.clone(),
+        laps: a.laps,
+        laps_for: Vec::new(),
+        jobs: a.common.jobs,
+        trace_hz: 20.0,
+        record_dir: None,
+    };
+    let tag = a.common.tag.clone().unwrap_or_else(|| "lead".into());
+    let wall = Instant::now();
+    let per = spec.paths.len() * spec.speeds.len();
+    let mut trials = Vec::new();
+    for &e in &a.leads {
+        let mut c = cfg.clone();
+        c.set("updater.epsilon_s", toml::Value::Float(e), "fkd-eval lead --leads")?;
+        let done = std::sync::atomic::AtomicUsize::new(0);
+        let runs = follow_all(&c, &spec, &|r| {
+            let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+            eprintln!("fkd-eval lead {e} s {}", progress_line(n, per, r));
+        })?;
+        let score_m = lead_score(&runs);
+        eprintln!(
+            "fkd-eval lead {e} s: {}",
+            score_m.map_or("a run did not complete its laps".into(), |s| format!("mean worst-lap Hausdorff {s:.4} m"))
+        );
+        trials.push(LeadTrial { epsilon_s: e, score_m, runs });
+    }
+    let wall_s = wall.elapsed().as_secs_f64();
+    let scores: Vec<(f64, Option<f64>)> = trials.iter().map(|t| (t.epsilon_s, t.score_m)).collect();
+    let chosen = choose_lead(&scores, current_s, a.margin);
+    let out = &a.common.out;
+    let json = serde_json::json!({
+        "experiment": "lead",
+        "meta": meta(&a.common, wall_s),
+        "controller": a.controller,
+        "paths": spec.paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "speeds": spec.speeds,
+        "laps": spec.laps,
+        "configured_epsilon_s": current_s,
+        "margin": a.margin,
+        "chosen_epsilon_s": chosen.map(|i| trials[i].epsilon_s),
+        "trials": trials,
+    });
+    write(&out.join(format!("{tag}.json")), &(serde_json::to_string_pretty(&json)? + "\n"))?;
+    let model = a.common.fkd_model.display();
+    let mut md = format!(
+        "# The updater lead\n\n{} with {model}, {per} runs of {} lap(s) per lead (configs {:?}); the configured \
+         lead {current_s} s is kept unless another scores more than {:.0} % lower.\n\n",
+        a.controller,
+        spec.laps,
+        a.common.sys.configs,
+        a.margin * 100.0
+    );
+    md.push_str(&lead_markdown(&trials, chosen, current_s));
+    let Some(i) = chosen else {
+        md.push_str("\n**No lead completed every run**: the model does not hold these paths on this car.\n");
+        write(&out.join(format!("{tag}.md")), &md)?;
+        println!("fkd-eval: lead: no lead completed every run ({}/{tag}.md)", out.display());
+        std::process::exit(3);
+    };
+    let e = trials[i].epsilon_s;
+    md.push_str(&format!("\n**Chosen: {e} s** ({}/{tag}.toml)\n", out.display()));
+    write(&out.join(format!("{tag}.md")), &md)?;
+    let toml = format!(
+        "# The updater lead for {model} on this car: fkd-eval lead chose it ({} with each of {:?} s on {per} runs, \
+         lowest mean worst-lap Hausdorff; {}/{tag}.md). Pass this file with --config after the car's own.\n\
+         [updater]\nepsilon_s = {e}\n",
+        a.controller,
+        a.leads,
+        out.display()
+    );
+    write(&out.join(format!("{tag}.toml")), &toml)?;
+    println!(
+        "fkd-eval: lead {e} s (configured {current_s} s; mean worst-lap Hausdorff {:.4} m) -> {}/{tag}.toml",
+        trials[i].score_m.unwrap_or(f64::NAN),
+        out.display()
+    );
     Ok(())
 }
 
