@@ -176,13 +176,17 @@ pub struct LeadTrial {
 }
 
 /// A lead's score: the mean over the runs of each run's worst lap's Hausdorff distance [m]; `None` when there
-/// are no runs or one did not complete its laps (a lead that loses the path is never chosen).
-pub fn lead_score(runs: &[FollowRun]) -> Option<f64> {
+/// are no runs, one did not complete its laps or one weaves (steering HF above `max_steer_hf_radps`, the
+/// deployment check's bound): such a lead is never chosen.
+pub fn lead_score(runs: &[FollowRun], max_steer_hf_radps: f64) -> Option<f64> {
     if runs.is_empty() {
         return None;
     }
     let mut sum = 0.0;
     for r in runs {
+        if r.outcome.steer_hf_rms_radps > max_steer_hf_radps {
+            return None;
+        }
         sum += r.worst_hausdorff_m.filter(|h| r.status == "ok" && h.is_finite())?;
     }
     Some(sum / runs.len() as f64)
@@ -810,11 +814,16 @@ mod tests {
     }
 
     #[test]
-    fn a_lead_is_scored_by_its_mean_worst_lap_and_disqualified_by_one_lost_run() {
-        let s = lead_score(&[lead_run("ok", 0.02), lead_run("ok", 0.04)]).unwrap();
+    fn a_lead_is_scored_by_its_mean_worst_lap_and_disqualified_by_one_lost_or_weaving_run() {
+        let s = lead_score(&[lead_run("ok", 0.02), lead_run("ok", 0.04)], f64::INFINITY).unwrap();
         assert!((s - 0.03).abs() < 1e-12, "{s}");
-        assert_eq!(lead_score(&[lead_run("ok", 0.02), lead_run("failed", 0.5)]), None);
-        assert_eq!(lead_score(&[]), None);
+        assert_eq!(lead_score(&[lead_run("ok", 0.02), lead_run("failed", 0.5)], f64::INFINITY), None);
+        assert_eq!(lead_score(&[], f64::INFINITY), None);
+        // Weaving disqualifies too, with a bound.
+        let mut weave = lead_run("ok", 0.02);
+        weave.outcome.steer_hf_rms_radps = 1.2;
+        assert_eq!(lead_score(&[weave.clone()], f64::INFINITY), Some(0.02));
+        assert_eq!(lead_score(&[weave], 1.0), None);
     }
 
     #[test]

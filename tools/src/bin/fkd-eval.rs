@@ -39,7 +39,8 @@ enum Cmd {
     /// Optimal connectivity: OUT/TAG.json, OUT/TAG.csv, OUT/TAG_summary.md, OUT/traces/TAG/CONTROLLER.csv.
     Connect(ConnectArgs),
     /// The updater lead ([updater] epsilon_s) for a model on a car: one controller drives the paths at the
-    /// speeds once per lead; the lead with the lowest mean worst-lap Hausdorff distance (every run completed) is
+    /// speeds once per lead; the lead with the lowest mean worst-lap Hausdorff distance (every run completed,
+    /// none weaving beyond --max-steer-hf) is
     /// written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. Exit status 3 when
     /// no lead completes every run.
     Lead(LeadArgs),
@@ -130,6 +131,10 @@ struct LeadArgs {
     /// Comma-separated leads to try [s] (the executor runs at 20 Hz: steps of a quarter of its period).
     #[arg(long, value_delimiter = ',', default_value = "0.0375,0.05,0.0625,0.075,0.0875,0.1,0.1125")]
     leads: Vec<f64>,
+    /// A lead with a run whose steering high-frequency RMS is above this (weaving) is never chosen [rad/s]
+    /// (scripts/fitness passes the deployment check's bound).
+    #[arg(long, value_name = "RAD_PER_S")]
+    max_steer_hf: Option<f64>,
     /// The configured lead (from the configs) is kept unless another one's score is lower by more than this
     /// fraction.
     #[arg(long, default_value_t = 0.02)]
@@ -359,10 +364,12 @@ fn lead(a: LeadArgs) -> Res<()> {
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             eprintln!("fkd-eval lead {e} s {}", progress_line(n, per, r));
         })?;
-        let score_m = lead_score(&runs);
+        let score_m = lead_score(&runs, a.max_steer_hf.unwrap_or(f64::INFINITY));
         eprintln!(
             "fkd-eval lead {e} s: {}",
-            score_m.map_or("a run did not complete its laps".into(), |s| format!("mean worst-lap Hausdorff {s:.4} m"))
+            score_m.map_or("a run did not complete its laps or weaved: not eligible".into(), |s| format!(
+                "mean worst-lap Hausdorff {s:.4} m"
+            ))
         );
         trials.push(LeadTrial { epsilon_s: e, score_m, runs });
     }
@@ -386,11 +393,14 @@ fn lead(a: LeadArgs) -> Res<()> {
     let model = a.common.fkd_model.display();
     let mut md = format!(
         "# The updater lead\n\n{} with {model}, {per} runs of {} lap(s) per lead (configs {:?}); the configured \
-         lead {current_s} s is kept unless another scores more than {:.0} % lower.\n\n",
+         lead {current_s} s is kept unless another scores more than {:.0} % lower. Score: the mean over the runs of \
+         the worst lap's Hausdorff distance; a lead with a run that does not complete its laps{} is not eligible \
+         (-).\n\n",
         a.controller,
         spec.laps,
         a.common.sys.configs,
-        a.margin * 100.0
+        a.margin * 100.0,
+        a.max_steer_hf.map_or(String::new(), |b| format!(" or weaves (steering HF above {b} rad/s)"))
     );
     md.push_str(&lead_markdown(&trials, chosen, current_s));
     let Some(i) = chosen else {
