@@ -769,9 +769,9 @@ mod tests {
         assert!(steer_hf_rms(&braking).is_nan());
     }
 
-    #[test]
-    fn fitness_names_every_run_and_bound_that_fails() {
-        let run = |path: &str, status: &str, h: f64, hf: f64| FollowRun {
+    /// A one-lap run at 2.5 m/s on `path` with worst Hausdorff `h` (only when ok) and steering HF `hf`.
+    fn run(path: &str, status: &str, h: f64, hf: f64) -> FollowRun {
+        FollowRun {
             controller: "optim-fkd".into(),
             path: path.into(),
             path_file: String::new(),
@@ -782,9 +782,13 @@ mod tests {
             max_distance_m: h,
             laps: Vec::new(),
             mean: None,
-            worst_hausdorff_m: Some(h),
+            worst_hausdorff_m: (status == "ok").then_some(h),
             outcome: RunOutcome { steer_hf_rms_radps: hf, ..Default::default() },
-        };
+        }
+    }
+
+    #[test]
+    fn fitness_names_every_run_and_bound_that_fails() {
         let b = FitnessBounds { max_hausdorff_m: 0.1, max_steer_hf_radps: 1.0 };
         assert_eq!(fitness(&[run("a", "ok", 0.05, 0.3), run("b", "ok", 0.09, 0.9)], b), (true, vec![]));
         let (fit, why) =
@@ -797,20 +801,7 @@ mod tests {
     }
 
     fn lead_run(status: &str, h: f64) -> FollowRun {
-        FollowRun {
-            controller: "optim-fkd".into(),
-            path: "p".into(),
-            path_file: String::new(),
-            speed_mps: 2.5,
-            laps_requested: 1,
-            laps_completed: usize::from(status == "ok"),
-            status: status.into(),
-            max_distance_m: h,
-            laps: Vec::new(),
-            mean: None,
-            worst_hausdorff_m: (status == "ok").then_some(h),
-            outcome: RunOutcome::default(),
-        }
+        run("p", status, h, 0.0)
     }
 
     #[test]

@@ -240,14 +240,19 @@ fn progress_line(n: usize, total: usize, r: &FollowRun) -> String {
     )
 }
 
-fn follow(a: FollowArgs) -> Res<()> {
-    let cfg = setup(&a.common)?;
-    if a.laps == 0 {
+fn check_laps_speeds(laps: usize, speeds: &[f64]) -> Res<()> {
+    if laps == 0 {
         return Err("--laps 0: expected at least 1".into());
     }
-    if let Some(v) = a.speeds.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
+    if let Some(v) = speeds.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
         return Err(format!("--speeds: {v} is not a positive speed").into());
     }
+    Ok(())
+}
+
+fn follow(a: FollowArgs) -> Res<()> {
+    let cfg = setup(&a.common)?;
+    check_laps_speeds(a.laps, &a.speeds)?;
     let spec = FollowSpec {
         controllers: controllers(&a.controllers, &a.common)?,
         paths: a.paths.clone(),
@@ -329,12 +334,7 @@ fn follow(a: FollowArgs) -> Res<()> {
 
 fn lead(a: LeadArgs) -> Res<()> {
     let cfg = setup(&a.common)?;
-    if a.laps == 0 {
-        return Err("--laps 0: expected at least 1".into());
-    }
-    if let Some(v) = a.speeds.iter().find(|v| !(v.is_finite() && **v > 0.0)) {
-        return Err(format!("--speeds: {v} is not a positive speed").into());
-    }
+    check_laps_speeds(a.laps, &a.speeds)?;
     if let Some(e) = a.leads.iter().find(|e| !(e.is_finite() && (0.0..=1.0).contains(*e))) {
         return Err(format!("--leads: {e} is not a lead in [0, 1] s").into());
     }
