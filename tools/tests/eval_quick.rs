@@ -21,6 +21,13 @@ fn eval(args: &[&str]) -> std::process::Output {
     o
 }
 
+/// `fkd-eval follow` with `controllers` on the rounded rectangle at 2 m/s for one lap into `out`, `extra` before
+/// `--out` (what these tests drive).
+fn follow_rr_one_lap(controllers: &str, extra: &[&str], out: &Path) -> std::process::Output {
+    let head = ["follow", "--controllers", controllers, "--paths", "paths/rounded_rectangle.csv", "--speeds", "2.0"];
+    eval(&[&head[..], &["--laps", "1"], extra, &["--out", out.to_str().unwrap()]].concat())
+}
+
 fn fkd_available() -> bool {
     repo().join("models/fkd.onnx").exists()
         && fkd_learn::onnx_model::OnnxFkd::load(repo().join("models/fkd.onnx")).is_ok()
@@ -33,21 +40,7 @@ fn quick_follow_writes_every_lap_and_sane_metrics() {
     if fkd_available() {
         controllers.push("optim-fkd");
     }
-    let cs = controllers.join(",");
-    let o = out.to_str().unwrap();
-    eval(&[
-        "follow",
-        "--controllers",
-        &cs,
-        "--paths",
-        "paths/rounded_rectangle.csv",
-        "--speeds",
-        "2.0",
-        "--laps",
-        "1",
-        "--out",
-        o,
-    ]);
+    follow_rr_one_lap(&controllers.join(","), &[], &out);
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("follow.json")).unwrap()).unwrap();
     let runs = json["runs"].as_array().unwrap();
@@ -81,23 +74,7 @@ fn a_recorded_run_is_training_data() {
     // --record: the lockstep run's streams in fkd-record's format, as fkd-train reads them (on-policy data).
     let out = out_dir("record");
     let rec = out.join("rec");
-    let o = out.to_str().unwrap();
-    let r = rec.to_str().unwrap();
-    eval(&[
-        "follow",
-        "--controllers",
-        "pure-pursuit",
-        "--paths",
-        "paths/rounded_rectangle.csv",
-        "--speeds",
-        "2.0",
-        "--laps",
-        "1",
-        "--record",
-        r,
-        "--out",
-        o,
-    ]);
+    follow_rr_one_lap("pure-pursuit", &["--record", rec.to_str().unwrap()], &out);
     let file = rec.join("rounded_rectangle__pure-pursuit__2.fkdlog");
     let streams = fkd_learn::dataset::read_streams(&file).unwrap();
     // About 11 s of driving: 200 Hz estimates, 20 Hz actuations.
@@ -174,22 +151,7 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
     assert!(md.contains("**chosen**") && md.contains("configured"), "{md}");
     // The override file sets the lead: following with it gives the chosen trial's figure (lockstep, fixed latency).
     let again = out.join("again");
-    let lead_toml = out.join("lead.toml");
-    eval(&[
-        "follow",
-        "--controllers",
-        "optim-bicycle",
-        "--config",
-        lead_toml.to_str().unwrap(),
-        "--paths",
-        "paths/rounded_rectangle.csv",
-        "--speeds",
-        "2.0",
-        "--laps",
-        "1",
-        "--out",
-        again.to_str().unwrap(),
-    ]);
+    follow_rr_one_lap("optim-bicycle", &["--config", out.join("lead.toml").to_str().unwrap()], &again);
     let f: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(again.join("follow.json")).unwrap()).unwrap();
     let trial = trials.iter().find(|t| t["epsilon_s"].as_f64() == Some(chosen)).unwrap();
