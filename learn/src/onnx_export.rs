@@ -19,7 +19,7 @@ use std::path::Path;
 use prost::Message;
 
 use crate::features::Prior;
-use crate::mlp::MlpWeights;
+use crate::mlp::{Dense, MlpWeights};
 
 /// The ONNX IR version written (ONNX 1.10+; ONNX Runtime reads it).
 pub const IR_VERSION: i64 = 8;
@@ -39,6 +39,8 @@ pub enum ExportError {
     DuplicateMetadata(String),
     #[error("cannot write the ONNX model to {path}: {source}")]
     Io { path: String, source: std::io::Error },
+    #[error("cannot read the weights of {path}: {reason} (expected an MLP written by fkd-train / fkd-export)")]
+    Read { path: String, reason: String },
 }
 
 /// The messages of `onnx.proto` that an MLP needs, with its field numbers. Fields that are absent here are
@@ -407,6 +409,55 @@ pub fn write_onnx(path: impl AsRef<Path>, w: &MlpWeights, metadata: &[(String, S
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// The weights of an MLP this module wrote, read back from the ONNX bytes (the inverse of [`export_onnx`]):
+/// the normalization and layer initializers by name, the prior from the graph (a `prior_add` node). `path`
+/// only names the model in errors. For training on from a model (`fkd-train --init`).
+pub fn read_weights(bytes: &[u8], path: &str) -> Result<MlpWeights, ExportError> {
+    let err = |reason: String| ExportError::Read { path: path.to_string(), reason };
+    let m = ModelProto::decode(bytes).map_err(|e| err(format!("not an ONNX model ({e})")))?;
+    let g = m.graph.ok_or_else(|| err("no graph".into()))?;
+    let floats = |name: &str| -> Result<(Vec<usize>, Vec<f32>), ExportError> {
+        let t = g.initializer.iter().find(|t| t.name == name).ok_or_else(|| err(format!("no initializer `{name}`")))?;
+        if t.data_type != FLOAT || t.raw_data.len() % 4 != 0 {
+            return Err(err(format!("initializer `{name}` is not raw f32 data (data type {})", t.data_type)));
+        }
+        let v: Vec<f32> = t.raw_data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+        let dims: Vec<usize> = t.dims.iter().map(|&d| d.max(0) as usize).collect();
+        if dims.iter().product::<usize>() != v.len() {
+            return Err(err(format!("initializer `{name}`: dims {dims:?} but {} values", v.len())));
+        }
+        Ok((dims, v))
+    };
+    let mut layers = Vec::new();
+    while g.initializer.iter().any(|t| t.name == format!("layer{}.weight", layers.len())) {
+        let i = layers.len();
+        let (dims, weight) = floats(&format!("layer{i}.weight"))?;
+        let (_, bias) = floats(&format!("layer{i}.bias"))?;
+        if dims.len() != 2 {
+            return Err(err(format!("layer{i}.weight has dims {dims:?}, expected [outputs, inputs]")));
+        }
+        layers.push(Dense { inputs: dims[1], outputs: dims[0], weight, bias });
+    }
+    let w = MlpWeights {
+        layers,
+        in_mean: floats("in_mean")?.1,
+        in_std: floats("in_std")?.1,
+        out_mean: floats("out_mean")?.1,
+        out_std: floats("out_std")?.1,
+        prior: if g.node.iter().any(|n| n.name == "prior_add") { Prior::Unicycle } else { Prior::None },
+    };
+    w.validate().map_err(err)?;
+    Ok(w)
+}
+
+/// [`read_weights`] of a file.
+pub fn read_onnx(path: impl AsRef<Path>) -> Result<MlpWeights, ExportError> {
+    let path = path.as_ref();
+    let bytes = std::fs::read(path)
+        .map_err(|e| ExportError::Read { path: path.display().to_string(), reason: e.to_string() })?;
+    read_weights(&bytes, &path.display().to_string())
+}
+
 /// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:
 /// for tests and benchmarks of the export and the runtime.
 pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
@@ -418,7 +469,7 @@ pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
         .map(|io| {
             let (inputs, outputs) = (io[0], io[1]);
             let a = (6.0 / inputs as f32).sqrt();
-            crate::mlp::Dense {
+            Dense {
                 inputs,
                 outputs,
                 weight: (0..inputs * outputs).map(|_| rng.random_range(-a..a)).collect(),
@@ -441,7 +492,6 @@ pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mlp::Dense;
 
     fn tiny() -> MlpWeights {
         MlpWeights {
@@ -488,6 +538,22 @@ mod tests {
         assert_eq!(ModelProto::decode(bytes.as_slice()).unwrap(), model_proto(&tiny(), &md).unwrap());
         // ModelProto field 1 (ir_version, varint) comes first: 0x08 0x08.
         assert_eq!(&bytes[..2], &[0x08, 0x08]);
+    }
+
+    #[test]
+    fn weights_read_back_from_the_bytes_with_their_prior() {
+        for prior in [Prior::None, Prior::Unicycle] {
+            let mut w = random_mlp(&[80, 16, 16, 60], 3);
+            w.prior = prior;
+            let bytes = export_onnx(&w, &[]).unwrap();
+            assert_eq!(read_weights(&bytes, "m.onnx").unwrap(), w);
+        }
+        let e = read_weights(b"not a model", "x.onnx").unwrap_err().to_string();
+        assert!(e.contains("x.onnx") && e.contains("not an ONNX model"), "{e}");
+        let mut m = model_proto(&tiny(), &[]).unwrap();
+        m.graph.as_mut().unwrap().initializer.retain(|t| t.name != "in_std");
+        let e = read_weights(&m.encode_to_vec(), "y.onnx").unwrap_err().to_string();
+        assert!(e.contains("no initializer `in_std`"), "{e}");
     }
 
     #[test]

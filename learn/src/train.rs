@@ -104,6 +104,13 @@ pub struct TrainConfig {
     /// one with the lowest validation loss is kept (1: one IKD, the paper's). The paper's IKD is a fragile
     /// baseline in closed loop from one initialization to the next (docs/training.md "The IKD baseline").
     pub ikd_candidates: usize,
+    /// The model the FKD started from ([`train_from`]; None: a fresh initialization), for the summary.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init: Option<String>,
+    /// An FKD started from a trained one is fine-tuned for this many epochs, from this learning rate
+    /// (decayed to `lr_final`); the IKD is still trained afresh with `epochs` and `lr`.
+    pub init_epochs: usize,
+    pub init_lr: f64,
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
@@ -126,6 +133,9 @@ impl Default for TrainConfig {
             threads: None,
             ikd: true,
             ikd_candidates: 1,
+            init: None,
+            init_epochs: 20,
+            init_lr: 3e-4,
             progress: false,
         }
     }
@@ -137,6 +147,12 @@ impl TrainConfig {
             return Err(TrainError::Config(format!(
                 "hidden {}, layers {}, epochs {} and batch {} must all be at least 1",
                 self.hidden, self.layers, self.epochs, self.batch
+            )));
+        }
+        if self.init_epochs == 0 || !(self.init_lr.is_finite() && self.init_lr > 0.0) {
+            return Err(TrainError::Config(format!(
+                "fine-tuning {} epochs from learning rate {}: expected at least 1 epoch and a positive rate",
+                self.init_epochs, self.init_lr
             )));
         }
         if self.ikd_candidates == 0 {
@@ -987,7 +1003,32 @@ pub fn normalizations(ds: &Dataset, layout: FkdLayout, prior: Prior) -> (Normali
 
 /// Trains the FKD and the IKD on `ds` and evaluates them on its validation windows.
 pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
+    train_from(ds, cfg, None)
+}
+
+/// [`train`], the FKD starting from `fkd_init` (a trained model's weights, e.g. another car's: fine-tuning)
+/// instead of a fresh initialization when given. Its normalization is kept (its weights are relative to it),
+/// and its size, input layout and prior must be `cfg`'s; the error names what differs.
+pub fn train_from(ds: &Dataset, cfg: &TrainConfig, fkd_init: Option<&MlpWeights>) -> Result<Trained> {
     cfg.validate()?;
+    if let Some(w) = fkd_init {
+        w.validate().map_err(|e| TrainError::Config(format!("the initial FKD: {e}")))?;
+        let hidden: Vec<usize> = w.layers[..w.layers.len() - 1].iter().map(|l| l.outputs).collect();
+        let (ins, outs) = (cfg.fkd_layout.inputs(), FKD_OUT);
+        if w.inputs() != ins || w.outputs() != outs || hidden != vec![cfg.hidden; cfg.layers] || w.prior != cfg.prior {
+            return Err(TrainError::Config(format!(
+                "the initial FKD is {} -> {hidden:?} -> {} with prior {:?}; this training is {ins} (layout {:?}) -> {} x \
+                 {} -> {outs} with prior {:?}",
+                w.inputs(),
+                w.outputs(),
+                w.prior,
+                cfg.fkd_layout,
+                cfg.hidden,
+                cfg.layers,
+                cfg.prior
+            )));
+        }
+    }
     if ds.train_windows.is_empty() || ds.val_windows.is_empty() {
         return Err(TrainError::Config(format!(
             "{} training and {} validation windows: need at least one of each",
@@ -997,6 +1038,7 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
     }
     let t_start = Instant::now();
     let (fkd_norm, ikd_norm) = normalizations(ds, cfg.fkd_layout, cfg.prior);
+    let fkd_norm = fkd_init.map_or(fkd_norm, Normalization::of);
     let dev = Device::Cpu;
     let val = ValSet::new(ds, 1024);
 
@@ -1007,11 +1049,18 @@ pub fn train(ds: &Dataset, cfg: &TrainConfig) -> Result<Trained> {
         Backend::Native => cfg.threads.unwrap_or_else(native::threads),
         Backend::Candle => candle_core::utils::get_num_threads(),
     };
-    let fkd_init = Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?;
+    let fkd_start = match fkd_init {
+        Some(w) => Trainable::from_weights(w)?,
+        None => Trainable::new(cfg.fkd_layout.inputs(), FKD_OUT, cfg.hidden, cfg.layers, fkd_norm, cfg.seed)?,
+    };
     let ikd_init = |k: usize| {
         Trainable::new(IKD_IN, IKD_OUT, cfg.hidden, cfg.layers, ikd_norm.clone(), cfg.seed.wrapping_add(1 + k as u64))
     };
-    let (fkd_net, fkd_summary) = train_net(fkd_init, fkd_loss, ds, &val, cfg, threads)?;
+    let fkd_cfg = match fkd_init {
+        Some(_) => TrainConfig { epochs: cfg.init_epochs, lr: cfg.init_lr, ..cfg.clone() },
+        None => cfg.clone(),
+    };
+    let (fkd_net, fkd_summary) = train_net(fkd_start, fkd_loss, ds, &val, &fkd_cfg, threads)?;
     // The IKD candidates one after the other, the best kept.
     let mut ikd_trained: Option<(Trainable, ModelSummary)> = None;
     let mut ikd_candidates_val_loss = Vec::new();
@@ -1402,6 +1451,9 @@ mod tests {
             threads: None,
             ikd: true,
             ikd_candidates: 1,
+            init: None,
+            init_epochs: 20,
+            init_lr: 3e-4,
             progress: false,
         };
         let a = train(&ds, &cfg).unwrap();
@@ -1442,8 +1494,32 @@ mod tests {
         assert_eq!(k.fkd, a.fkd, "the FKD does not depend on the IKD candidates");
         assert_eq!(a.summary.ikd_candidates_val_loss, vec![ikd_summary.final_val_loss as f64]);
         assert!(train(&ds, &TrainConfig { ikd_candidates: 0, ..cfg.clone() }).is_err(), "0 candidates");
-        let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg }).unwrap();
+        let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg.clone() }).unwrap();
         assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
+
+        // Training on from a trained FKD (fine-tuning): it starts where that one ended, not from scratch,
+        // with its normalization; a model of another size or prior is refused, naming both.
+        let one = TrainConfig { epochs: 1, init_epochs: 1, ikd: false, ..cfg.clone() };
+        let d = train_from(&ds, &one, Some(&a.fkd)).unwrap();
+        let fresh = train(&ds, &one).unwrap();
+        assert!(
+            d.summary.fkd.epochs[0].val_loss < 0.5 * fresh.summary.fkd.epochs[0].val_loss,
+            "from the trained model {:?} vs fresh {:?}",
+            d.summary.fkd.epochs,
+            fresh.summary.fkd.epochs
+        );
+        assert_eq!((&d.fkd.in_mean, &d.fkd.out_std), (&a.fkd.in_mean, &a.fkd.out_std));
+        assert_ne!(d.fkd.layers[0].weight, a.fkd.layers[0].weight, "and trained on");
+        let e = train_from(&ds, &TrainConfig { hidden: 16, ..one.clone() }, Some(&a.fkd))
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("[32, 32]") && e.contains("16 x 2"), "{e}");
+        let e = train_from(&ds, &TrainConfig { prior: Prior::Unicycle, ..one }, Some(&a.fkd))
+            .err()
+            .expect("refused")
+            .to_string();
+        assert!(e.contains("prior None") && e.contains("prior Unicycle"), "{e}");
     }
 
     /// An actuator with a dead time: like [`lag_system`], but the speed and turn rate follow the command of
@@ -1489,6 +1565,9 @@ mod tests {
             threads: None,
             ikd: true,
             ikd_candidates: 1,
+            init: None,
+            init_epochs: 20,
+            init_lr: 3e-4,
             progress: false,
         };
         let v1 = train(&ds, &cfg).unwrap();

@@ -84,8 +84,41 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     let s: serde_json::Value = serde_json::from_str(&read(&b, "summary.json")).unwrap();
     assert!(s["ikd"].is_null() && s["fkd"]["epochs"].as_array().unwrap().len() == 4, "{}", s["ikd"]);
 
+    // --init: fine-tuning a's FKD (layout, prior, size and normalization from the model) starts where a ended.
+    let c = temp_path("train_c");
+    let init = a.join("fkd.onnx");
+    let oc = train(
+        &[&rec],
+        &c,
+        &["--init", init.to_str().unwrap(), "--init-epochs", "2", "--segment-s", "15", "--fkd-only", "--quiet"],
+    );
+    assert!(oc.status.success(), "{}", stderr(&oc));
+    let sc: serde_json::Value = serde_json::from_str(&read(&c, "summary.json")).unwrap();
+    let sa: serde_json::Value = serde_json::from_str(&read(&a, "summary.json")).unwrap();
+    assert_eq!(sc["train_config"]["init"].as_str(), init.to_str(), "the summary names the model it started from");
+    let (ec, ea) = (sc["fkd"]["epochs"].as_array().unwrap(), sa["fkd"]["epochs"].as_array().unwrap());
+    assert_eq!(ec.len(), 2);
+    assert!(
+        ec[0]["val_loss"].as_f64().unwrap() < ea[0]["val_loss"].as_f64().unwrap(),
+        "fine-tuning starts from the trained model: {ec:?} vs {ea:?}"
+    );
+    let fc: serde_json::Value = serde_json::from_str(&read(&c, "fkd_weights.json")).unwrap();
+    assert_eq!((&fc["in_mean"], &fc["prior"]), (&fkd["in_mean"], &fkd["prior"]), "its normalization and prior kept");
+    let bad = train(&[&rec], &c, &["--init", init.to_str().unwrap(), "--layout", "v1", "--quiet"]);
+    assert!(
+        !bad.status.success() && stderr(&bad).contains("100") && stderr(&bad).contains("layout V1"),
+        "{}",
+        stderr(&bad)
+    );
+    let bad = train(&[&rec], &c, &["--init", rec.to_str().unwrap(), "--quiet"]);
+    assert!(
+        !bad.status.success() && stderr(&bad).contains(&format!("cannot read the weights of {}", rec.display())),
+        "{}",
+        stderr(&bad)
+    );
+
     exported_models_match_candle_on_the_validation_windows(&rec, &a);
-    for p in [&rec, &a, &b] {
+    for p in [&rec, &a, &b, &c] {
         let _ = std::fs::remove_dir_all(p);
         let _ = std::fs::remove_file(p);
     }
@@ -179,7 +212,7 @@ fn help_and_errors_name_what_is_wrong() {
     let h = Command::new(bin("fkd-train")).arg("--help").output().unwrap();
     assert!(h.status.success());
     let text = String::from_utf8_lossy(&h.stdout);
-    for flag in ["--data", "--out", "--epochs", "--seed", "--hidden", "--layers", "--lr"] {
+    for flag in ["--data", "--out", "--epochs", "--seed", "--hidden", "--layers", "--lr", "--init"] {
         assert!(text.contains(flag), "--help lacks {flag}: {text}");
     }
 

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
 use fkd_learn::features::{FkdLayout, Prior};
-use fkd_learn::onnx_export::export_trained;
-use fkd_learn::train::{train, Backend, TrainConfig, TrainSummary};
+use fkd_learn::onnx_export::{export_trained, read_onnx};
+use fkd_learn::train::{train_from, Backend, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -33,12 +33,24 @@ struct Args {
     /// Seed of the split, the initialization and the batch order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Width of each hidden layer.
-    #[arg(long, default_value_t = 256)]
-    hidden: usize,
-    /// Number of hidden layers.
-    #[arg(long, default_value_t = 6)]
-    layers: usize,
+    /// Width of each hidden layer (default 256; with --init, the initial model's).
+    #[arg(long)]
+    hidden: Option<usize>,
+    /// Number of hidden layers (default 6; with --init, the initial model's).
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Start the FKD from this trained model (ONNX, written by fkd-train or fkd-export) instead of a fresh
+    /// initialization, and train it on the --data: fine-tuning, e.g. the shipped model on your own car's
+    /// recordings (docs/training.md). Its size, layout, prior and normalization are kept; --layout, --prior,
+    /// --hidden and --layers, if given, must agree with it.
+    #[arg(long, value_name = "MODEL.onnx")]
+    init: Option<PathBuf>,
+    /// With --init: the FKD's fine-tuning epochs (the IKD, trained afresh, keeps --epochs).
+    #[arg(long, default_value_t = 20)]
+    init_epochs: usize,
+    /// With --init: the fine-tuning's starting learning rate (decayed to --lr-final; the IKD keeps --lr).
+    #[arg(long, default_value_t = 3e-4)]
+    init_lr: f64,
     /// Adam's learning rate at the start ...
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
@@ -59,13 +71,15 @@ struct Args {
     /// FKD input layout: v2 = past states, next controls and the 10 past controls (what the actuators were
     /// told over the history: a lagging servo's or ESC's hidden state; docs/onnx.md); v1 = the paper's (no
     /// past controls).
-    #[arg(long, value_name = "v1|v2", default_value = "v2")]
-    layout: FkdLayout,
+    /// Default v2 (with --init, the initial model's).
+    #[arg(long, value_name = "v1|v2")]
+    layout: Option<FkdLayout>,
     /// What the FKD adds to its network's output: unicycle = the states a unicycle reaches on the commanded
     /// controls, so the network learns only the residual (docs/training.md "Priors": half the error at
     /// 1.5 m/s); none = the paper's (the network's output is the prediction).
-    #[arg(long, value_enum, default_value = "unicycle")]
-    prior: Prior,
+    /// Default unicycle (with --init, the initial model's).
+    #[arg(long, value_enum)]
+    prior: Option<Prior>,
     /// Clip the global gradient norm to this before each Adam step (0: no clipping): the recurrent rollout is
     /// an RNN, and one runaway batch can otherwise wreck a training run.
     #[arg(long, default_value_t = 10.0)]
@@ -112,21 +126,44 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         seed: a.seed,
         ..Default::default()
     };
+    // With --init, the size, layout and prior are the initial model's; given ones must agree
+    // (train_from names a difference).
+    let init = match &a.init {
+        Some(p) => Some(read_onnx(p)?),
+        None => None,
+    };
+    let (hidden, layers, layout, prior) = match &init {
+        Some(w) => (
+            a.hidden.unwrap_or(w.layers[0].outputs),
+            a.layers.unwrap_or(w.layers.len() - 1),
+            a.layout.unwrap_or(if w.inputs() == FkdLayout::V1.inputs() { FkdLayout::V1 } else { FkdLayout::V2 }),
+            a.prior.unwrap_or(w.prior),
+        ),
+        None => (
+            a.hidden.unwrap_or(256),
+            a.layers.unwrap_or(6),
+            a.layout.unwrap_or(FkdLayout::V2),
+            a.prior.unwrap_or(Prior::Unicycle),
+        ),
+    };
     let tcfg = TrainConfig {
-        hidden: a.hidden,
-        layers: a.layers,
+        hidden,
+        layers,
         epochs: a.epochs,
         lr: a.lr,
         lr_final: a.lr_final,
         batch: a.batch,
         seed: a.seed,
-        fkd_layout: a.layout,
-        prior: a.prior,
+        fkd_layout: layout,
+        prior,
         max_grad_norm: a.max_grad_norm,
         backend: a.backend,
         threads: a.threads,
         ikd: !a.fkd_only,
         ikd_candidates: a.ikd_candidates,
+        init: a.init.as_ref().map(|p| p.display().to_string()),
+        init_epochs: a.init_epochs,
+        init_lr: a.init_lr,
         progress: !a.quiet,
     };
     tcfg.validate()?;
@@ -150,7 +187,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         100.0 * c.lateral_share[2]
     );
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
-    let t = train(&ds, &tcfg)?;
+    let t = train_from(&ds, &tcfg, init.as_ref())?;
     let write = |name: &str, json: String| -> Result<(), String> {
         let p = a.out.join(name);
         std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))
