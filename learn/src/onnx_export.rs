@@ -458,6 +458,16 @@ pub fn read_onnx(path: impl AsRef<Path>) -> Result<MlpWeights, ExportError> {
     read_weights(&bytes, &path.display().to_string())
 }
 
+/// The metadata (`metadata_props`, in file order) of an ONNX model file, e.g. to carry a model's description
+/// over to a model made from it (`fkd-export --blend`).
+pub fn read_onnx_metadata(path: impl AsRef<Path>) -> Result<Vec<(String, String)>, ExportError> {
+    let path = path.as_ref();
+    let err = |reason: String| ExportError::Read { path: path.display().to_string(), reason };
+    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
+    let m = ModelProto::decode(bytes.as_slice()).map_err(|e| err(format!("not an ONNX model ({e})")))?;
+    Ok(m.metadata_props.into_iter().map(|p| (p.key, p.value)).collect())
+}
+
 /// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:
 /// for tests and benchmarks of the export and the runtime.
 pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {

@@ -117,6 +117,28 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
         stderr(&bad)
     );
 
+    // fkd-export --blend: halfway between a's FKD and its fine-tuned version c, a model of the same contract;
+    // an FKD and an IKD (another size and normalization) are refused, the error naming what differs.
+    let blended = c.join("blend.onnx");
+    let blend = |to: &Path, out: &Path| {
+        let mut cmd = Command::new(bin("fkd-export"));
+        cmd.arg("--blend").arg(&init).arg(to).arg("--out").arg(out).output().unwrap()
+    };
+    let ob = blend(&c.join("fkd.onnx"), &blended);
+    assert!(ob.status.success(), "{}", stderr(&ob));
+    let wb = fkd_learn::onnx_export::read_onnx(&blended).unwrap();
+    let (wa, wc) = (
+        fkd_learn::onnx_export::read_onnx(&init).unwrap(),
+        fkd_learn::onnx_export::read_onnx(c.join("fkd.onnx")).unwrap(),
+    );
+    let (x, y, z) = (wa.layers[0].weight[7], wc.layers[0].weight[7], wb.layers[0].weight[7]);
+    assert!(x != y && (z - (x + y) / 2.0).abs() < 1e-6, "{x} {y} {z}");
+    assert!(OnnxFkd::load(&blended).is_ok(), "the blend loads as an FKD");
+    let meta = fkd_learn::onnx_export::read_onnx_metadata(&blended).unwrap();
+    assert!(meta.iter().any(|(k, v)| k == "blend" && v.contains("\"alpha\":0.5")), "{meta:?}");
+    let bad = blend(&a.join("ikd.onnx"), &c.join("bad.onnx"));
+    assert!(!bad.status.success() && stderr(&bad).contains("differ in size"), "{}", stderr(&bad));
+
     exported_models_match_candle_on_the_validation_windows(&rec, &a);
     for p in [&rec, &a, &b, &c] {
         let _ = std::fs::remove_dir_all(p);
