@@ -413,9 +413,32 @@ pub fn write_onnx(path: impl AsRef<Path>, w: &MlpWeights, metadata: &[(String, S
 /// the normalization and layer initializers by name, the prior from the graph (a `prior_add` node). `path`
 /// only names the model in errors. For training on from a model (`fkd-train --init`).
 pub fn read_weights(bytes: &[u8], path: &str) -> Result<MlpWeights, ExportError> {
+    weights_of(&decode(bytes, path)?, path)
+}
+
+/// [`read_weights`] of a file.
+pub fn read_onnx(path: impl AsRef<Path>) -> Result<MlpWeights, ExportError> {
+    Ok(read_onnx_with_metadata(path)?.0)
+}
+
+/// [`read_onnx`] and the model's metadata (`metadata_props`, in file order), e.g. to carry a model's description
+/// over to a model made from it (`fkd-export --blend`).
+pub fn read_onnx_with_metadata(path: impl AsRef<Path>) -> Result<(MlpWeights, Vec<(String, String)>), ExportError> {
+    let (file, path) = (path.as_ref(), path.as_ref().display().to_string());
+    let bytes = std::fs::read(file).map_err(|e| ExportError::Read { path: path.clone(), reason: e.to_string() })?;
+    let m = decode(&bytes, &path)?;
+    let w = weights_of(&m, &path)?;
+    Ok((w, m.metadata_props.into_iter().map(|p| (p.key, p.value)).collect()))
+}
+
+fn decode(bytes: &[u8], path: &str) -> Result<ModelProto, ExportError> {
+    ModelProto::decode(bytes)
+        .map_err(|e| ExportError::Read { path: path.to_string(), reason: format!("not an ONNX model ({e})") })
+}
+
+fn weights_of(m: &ModelProto, path: &str) -> Result<MlpWeights, ExportError> {
     let err = |reason: String| ExportError::Read { path: path.to_string(), reason };
-    let m = ModelProto::decode(bytes).map_err(|e| err(format!("not an ONNX model ({e})")))?;
-    let g = m.graph.ok_or_else(|| err("no graph".into()))?;
+    let g = m.graph.as_ref().ok_or_else(|| err("no graph".into()))?;
     let floats = |name: &str| -> Result<(Vec<usize>, Vec<f32>), ExportError> {
         let t = g.initializer.iter().find(|t| t.name == name).ok_or_else(|| err(format!("no initializer `{name}`")))?;
         if t.data_type != FLOAT || t.raw_data.len() % 4 != 0 {
@@ -448,24 +471,6 @@ pub fn read_weights(bytes: &[u8], path: &str) -> Result<MlpWeights, ExportError>
     };
     w.validate().map_err(err)?;
     Ok(w)
-}
-
-/// [`read_weights`] of a file.
-pub fn read_onnx(path: impl AsRef<Path>) -> Result<MlpWeights, ExportError> {
-    let path = path.as_ref();
-    let bytes = std::fs::read(path)
-        .map_err(|e| ExportError::Read { path: path.display().to_string(), reason: e.to_string() })?;
-    read_weights(&bytes, &path.display().to_string())
-}
-
-/// The metadata (`metadata_props`, in file order) of an ONNX model file, e.g. to carry a model's description
-/// over to a model made from it (`fkd-export --blend`).
-pub fn read_onnx_metadata(path: impl AsRef<Path>) -> Result<Vec<(String, String)>, ExportError> {
-    let path = path.as_ref();
-    let err = |reason: String| ExportError::Read { path: path.display().to_string(), reason };
-    let bytes = std::fs::read(path).map_err(|e| err(e.to_string()))?;
-    let m = ModelProto::decode(bytes.as_slice()).map_err(|e| err(format!("not an ONNX model ({e})")))?;
-    Ok(m.metadata_props.into_iter().map(|p| (p.key, p.value)).collect())
 }
 
 /// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:

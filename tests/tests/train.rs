@@ -134,7 +134,7 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     let (x, y, z) = (wa.layers[0].weight[7], wc.layers[0].weight[7], wb.layers[0].weight[7]);
     assert!(x != y && (z - (x + y) / 2.0).abs() < 1e-6, "{x} {y} {z}");
     assert!(OnnxFkd::load(&blended).is_ok(), "the blend loads as an FKD");
-    let meta = fkd_learn::onnx_export::read_onnx_metadata(&blended).unwrap();
+    let meta = fkd_learn::onnx_export::read_onnx_with_metadata(&blended).unwrap().1;
     assert!(meta.iter().any(|(k, v)| k == "blend" && v.contains("\"alpha\":0.5")), "{meta:?}");
     let bad = blend(&a.join("ikd.onnx"), &c.join("bad.onnx"));
     assert!(!bad.status.success() && stderr(&bad).contains("differ in size"), "{}", stderr(&bad));

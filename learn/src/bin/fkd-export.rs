@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use fkd_learn::mlp::MlpWeights;
-use fkd_learn::onnx_export::{export_trained, read_onnx, read_onnx_metadata, write_onnx};
+use fkd_learn::onnx_export::{export_trained, read_onnx, read_onnx_with_metadata, write_onnx};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -69,10 +69,10 @@ fn run(a: Args) -> Result<(), String> {
 }
 
 fn blend(from: &PathBuf, to: &PathBuf, alpha: f32, out: &PathBuf) -> Result<(), String> {
-    let (wf, wt) = (read_onnx(from).map_err(|e| e.to_string())?, read_onnx(to).map_err(|e| e.to_string())?);
+    let wf = read_onnx(from).map_err(|e| e.to_string())?;
+    let (wt, meta) = read_onnx_with_metadata(to).map_err(|e| e.to_string())?;
     let w = wf.blend(&wt, alpha).map_err(|e| format!("--blend {} {}: {e}", from.display(), to.display()))?;
-    let mut meta: Vec<(String, String)> =
-        read_onnx_metadata(to).map_err(|e| e.to_string())?.into_iter().filter(|(k, _)| k != "blend").collect();
+    let mut meta: Vec<(String, String)> = meta.into_iter().filter(|(k, _)| k != "blend").collect();
     let note =
         serde_json::json!({ "from": from.display().to_string(), "to": to.display().to_string(), "alpha": alpha });
     meta.push(("blend".into(), note.to_string()));

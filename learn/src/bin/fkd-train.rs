@@ -136,7 +136,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         Some(w) => (
             a.hidden.unwrap_or(w.layers[0].outputs),
             a.layers.unwrap_or(w.layers.len() - 1),
-            a.layout.unwrap_or(if w.inputs() == FkdLayout::V1.inputs() { FkdLayout::V1 } else { FkdLayout::V2 }),
+            a.layout.unwrap_or(FkdLayout::from_inputs(w.inputs()).unwrap_or(FkdLayout::V2)),
             a.prior.unwrap_or(w.prior),
         ),
         None => (
