@@ -518,6 +518,7 @@ pub fn rollout(params: &Params, norm: &Normalization, b: &Rows, s: &mut Scratch)
 }
 
 /// Adam (candle's AdamW with weight decay 0: bias-corrected moments, `eps` outside the square root).
+#[derive(Debug, Clone)]
 pub struct Adam {
     m: Params,
     v: Params,

@@ -54,8 +54,11 @@ pub enum TrainError {
     Candle(#[from] candle_core::Error),
     #[error("invalid training configuration: {0}")]
     Config(String),
-    #[error("training diverged: the {model} loss became {loss} in epoch {epoch}")]
-    Diverged { model: &'static str, loss: f32, epoch: usize },
+    #[error(
+        "training diverged: the {model} loss became {loss} in epoch {epoch}, also after {restarts} restarts of the \
+         epoch at half the learning rate each (try a lower --lr)"
+    )]
+    Diverged { model: &'static str, loss: f32, epoch: usize, restarts: usize },
 }
 
 /// The implementation of the training step.
@@ -597,7 +600,21 @@ pub struct ModelSummary {
     pub grad_norm_median: f64,
     pub grad_norm_max: f64,
     pub clipped_fraction: f64,
+    /// Every epoch whose loss became non-finite: training went back to the epoch's start (weights and optimizer
+    /// state) and went on at half the learning rate (`lr_scale`: the factor on the schedule from then on).
+    pub lr_backoffs: Vec<LrBackoff>,
 }
+
+/// One restart of an epoch after a non-finite loss ([`ModelSummary::lr_backoffs`]).
+#[derive(Debug, Clone, Serialize)]
+pub struct LrBackoff {
+    pub epoch: usize,
+    /// The learning rate's factor from then on (0.5 after the first, 0.25 after the second, ...).
+    pub lr_scale: f64,
+}
+
+/// Restarts of an epoch at half the learning rate before training gives up as diverged.
+pub const MAX_LR_BACKOFFS: usize = 3;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainSummary {
@@ -751,6 +768,10 @@ trait Learner {
     /// loss and the gradient's norm before clipping.
     fn step(&mut self, rows: &Rows, lr: f64, max_grad_norm: f64) -> Result<(f32, f64)>;
     fn val_loss(&mut self, val: &ValSet) -> Result<f32>;
+    /// Keeps a copy of the weights and the optimizer's state for [`Learner::restore`].
+    fn save(&mut self) -> Result<()>;
+    /// Back to the weights of the last [`Learner::save`] (and its optimizer state where the backend can).
+    fn restore(&mut self) -> Result<()>;
 }
 
 struct CandleLearner {
@@ -758,13 +779,14 @@ struct CandleLearner {
     loss: Loss,
     vars: Vec<Var>,
     opt: AdamW,
+    saved: Vec<Tensor>,
 }
 
 impl CandleLearner {
     fn new(net: Trainable, loss: Loss, lr: f64) -> Result<Self> {
         let vars = net.vars();
         let opt = AdamW::new(vars.clone(), ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() })?;
-        Ok(Self { net, loss, vars, opt })
+        Ok(Self { net, loss, vars, opt, saved: Vec::new() })
     }
 }
 
@@ -780,6 +802,19 @@ impl Learner for CandleLearner {
     fn val_loss(&mut self, val: &ValSet) -> Result<f32> {
         val.loss(&self.loss, &self.net.mlp_detached()?, &self.net.dev)
     }
+    fn save(&mut self) -> Result<()> {
+        self.saved = self.vars.iter().map(|v| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?;
+        Ok(())
+    }
+    /// The weights come back; candle's AdamW does not expose its moments, so they start afresh.
+    fn restore(&mut self) -> Result<()> {
+        for (v, t) in self.vars.iter().zip(&self.saved) {
+            v.set(t)?;
+        }
+        let lr = self.opt.learning_rate();
+        self.opt = AdamW::new(self.vars.clone(), ParamsAdamW { lr, weight_decay: 0.0, ..Default::default() })?;
+        Ok(())
+    }
 }
 
 /// The hand-written training step ([`crate::native`]): the parameters, Adam's moments and one scratch per
@@ -791,6 +826,7 @@ struct NativeLearner {
     task: Kind,
     adam: native::Adam,
     scratch: Vec<native::Scratch>,
+    saved: Option<(native::Params, native::Adam)>,
 }
 
 impl NativeLearner {
@@ -806,6 +842,7 @@ impl NativeLearner {
             norm,
             task,
             params,
+            saved: None,
         }
     }
     fn weights(&self) -> MlpWeights {
@@ -831,6 +868,23 @@ impl Learner for NativeLearner {
             n += r.n;
         }
         Ok((sum / n.max(1) as f64) as f32)
+    }
+    fn save(&mut self) -> Result<()> {
+        match &mut self.saved {
+            Some((p, a)) => {
+                p.clone_from(&self.params);
+                a.clone_from(&self.adam);
+            }
+            None => self.saved = Some((self.params.clone(), self.adam.clone())),
+        }
+        Ok(())
+    }
+    fn restore(&mut self) -> Result<()> {
+        if let Some((p, a)) = &self.saved {
+            self.params.clone_from(p);
+            self.adam.clone_from(a);
+        }
+        Ok(())
     }
 }
 
@@ -888,18 +942,26 @@ fn train_one(
     let mut epochs = Vec::new();
     let total = cfg.epochs * n.div_ceil(cfg.batch);
     let mut rows = Rows::default();
-    for epoch in 0..cfg.epochs {
+    // A non-finite loss (a step too long for this data: the recurrent rollout blew up) sends training back to
+    // the epoch's start at half the learning rate, at most MAX_LR_BACKOFFS times.
+    let (mut lr_scale, mut lr_backoffs) = (1.0, Vec::new());
+    let mut epoch = 0;
+    while epoch < cfg.epochs {
         let t_epoch = Instant::now();
         let order = epoch_order(cfg.seed, epoch, n);
         let (mut sum, mut seen) = (0f64, 0usize);
+        learner.save()?;
+        let (iterations_0, norms_0) = (iterations, grad_norms.len());
+        let mut diverged = None;
         for idx in order.chunks(cfg.batch) {
             let t0 = Instant::now();
             rows.clear();
             idx.iter().for_each(|&i| rows.push(&ds.train_window(i)));
-            let (lv, gn) = learner.step(&rows, cosine_lr(cfg, iterations, total), cfg.max_grad_norm)?;
+            let (lv, gn) = learner.step(&rows, lr_scale * cosine_lr(cfg, iterations, total), cfg.max_grad_norm)?;
             grad_norms.push(gn);
             if !lv.is_finite() {
-                return Err(TrainError::Diverged { model: name, loss: lv, epoch: epoch + 1 });
+                diverged = Some(lv);
+                break;
             }
             opt_s += t0.elapsed().as_secs_f64();
             iterations += 1;
@@ -910,6 +972,22 @@ fn train_one(
             let eta = ((cfg.epochs - epoch) * n - seen) as f64 / rate;
             progress.update((epoch + 1, cfg.epochs), (seen, n), sum / seen as f64, rate, eta);
         }
+        if let Some(loss) = diverged {
+            if lr_backoffs.len() == MAX_LR_BACKOFFS {
+                return Err(TrainError::Diverged { model: name, loss, epoch: epoch + 1, restarts: MAX_LR_BACKOFFS });
+            }
+            learner.restore()?;
+            (iterations, lr_scale) = (iterations_0, lr_scale * 0.5);
+            grad_norms.truncate(norms_0);
+            lr_backoffs.push(LrBackoff { epoch: epoch + 1, lr_scale });
+            progress.line(&format!(
+                "{name} epoch {}/{}: the loss became {loss}; back to the epoch's start at {lr_scale} x the learning \
+                 rate",
+                epoch + 1,
+                cfg.epochs
+            ));
+            continue;
+        }
         let train_loss = (sum / seen.max(1) as f64) as f32;
         let val_loss = learner.val_loss(val)?;
         let e = EpochLoss { epoch: epoch + 1, train_loss, val_loss, seconds: t_epoch.elapsed().as_secs_f64() };
@@ -918,6 +996,7 @@ fn train_one(
             e.epoch, cfg.epochs, e.train_loss, e.val_loss, e.seconds
         ));
         epochs.push(e);
+        epoch += 1;
     }
     let last = epochs.last().expect("at least one epoch");
     let (inputs, outputs, loss_name) = match kind {
@@ -946,6 +1025,7 @@ fn train_one(
         } else {
             0.0
         },
+        lr_backoffs,
     })
 }
 
@@ -1764,5 +1844,57 @@ mod tests {
         let (m, s) = column_stats(&[1.0, 5.0, 3.0, 5.0], 2);
         assert_eq!(m, vec![2.0, 5.0]);
         assert_eq!(s, vec![1.0, 1.0]);
+    }
+
+    /// A learner whose loss turns NaN whenever the learning rate is above `max_lr` (after a few good steps),
+    /// counting saves and restores.
+    struct Brittle {
+        max_lr: f64,
+        steps: usize,
+        saves: usize,
+        restores: usize,
+    }
+
+    impl Learner for Brittle {
+        fn step(&mut self, _: &Rows, lr: f64, _: f64) -> Result<(f32, f64)> {
+            self.steps += 1;
+            Ok((if lr > self.max_lr && self.steps % 5 == 0 { f32::NAN } else { 1.0 }, 1.0))
+        }
+        fn val_loss(&mut self, _: &ValSet) -> Result<f32> {
+            Ok(1.0)
+        }
+        fn save(&mut self) -> Result<()> {
+            self.saves += 1;
+            Ok(())
+        }
+        fn restore(&mut self) -> Result<()> {
+            self.restores += 1;
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn a_non_finite_loss_restarts_the_epoch_at_half_the_learning_rate_then_gives_up() {
+        let ts: Vec<Trajectory> = (0..2).map(|i| lag_system(300, i)).collect();
+        let ds = Dataset::from_trajectories(ts, vec![], DatasetConfig { stride: 2, ..Default::default() }).unwrap();
+        let val = ValSet::new(&ds, 64);
+        let cfg = TrainConfig { epochs: 3, lr: 1e-3, lr_final: 1e-4, batch: 16, progress: false, ..Default::default() };
+        // 1e-3 and 5e-4 blow up, 2.5e-4 (and the cosine below it) does not: two restarts, both of epoch 1.
+        let mut l = Brittle { max_lr: 3e-4, steps: 0, saves: 0, restores: 0 };
+        let s = train_one(Kind::Fkd, &ds, &val, &mut l, &cfg).unwrap();
+        assert_eq!(s.epochs.len(), 3, "every epoch trained once it went through");
+        let b: Vec<(usize, f64)> = s.lr_backoffs.iter().map(|b| (b.epoch, b.lr_scale)).collect();
+        assert_eq!(b, vec![(1, 0.5), (1, 0.25)]);
+        assert_eq!((l.restores, l.saves), (2, 5), "saved at each epoch's start (epoch 1 three times)");
+        assert_eq!(s.iterations, 3 * ds.train_windows.len().div_ceil(16), "the restarted steps are not counted");
+        // Never good enough: after MAX_LR_BACKOFFS restarts, the error says so.
+        let mut l = Brittle { max_lr: 1e-9, steps: 0, saves: 0, restores: 0 };
+        match train_one(Kind::Fkd, &ds, &val, &mut l, &cfg) {
+            Err(e @ TrainError::Diverged { epoch: 1, restarts: MAX_LR_BACKOFFS, .. }) => {
+                assert!(e.to_string().contains("try a lower --lr"), "{e}")
+            }
+            other => panic!("expected Diverged after {MAX_LR_BACKOFFS} restarts, got {:?}", other.map(|s| s.epochs)),
+        }
+        assert_eq!(l.restores, MAX_LR_BACKOFFS);
     }
 }

@@ -248,6 +248,15 @@ fn report(s: &TrainSummary) {
         s.fkd.grad_norm_max,
         100.0 * s.fkd.clipped_fraction
     );
+    for (name, m) in [("FKD", Some(&s.fkd)), ("IKD", s.ikd.as_ref())] {
+        for b in m.map(|m| m.lr_backoffs.as_slice()).unwrap_or_default() {
+            eprintln!(
+                "fkd-train: {name}: the loss became non-finite in epoch {}; that epoch was restarted from its start \
+                 at {} x the learning rate (summary.json lr_backoffs)",
+                b.epoch, b.lr_scale
+            );
+        }
+    }
     eprintln!("validation, median position error [m] (heading [rad]), FKD vs kinematic bicycle:");
     eprintln!("{:>12} {:>7}  {:>26}  {:>26}  {:>26}  {:>26}", "band", "windows", "0.5 s", "1 s", "2 s", "3 s");
     for b in &s.validation {
