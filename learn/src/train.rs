@@ -870,13 +870,7 @@ impl Learner for NativeLearner {
         Ok((sum / n.max(1) as f64) as f32)
     }
     fn save(&mut self) -> Result<()> {
-        match &mut self.saved {
-            Some((p, a)) => {
-                p.clone_from(&self.params);
-                a.clone_from(&self.adam);
-            }
-            None => self.saved = Some((self.params.clone(), self.adam.clone())),
-        }
+        self.saved = Some((self.params.clone(), self.adam.clone()));
         Ok(())
     }
     fn restore(&mut self) -> Result<()> {
