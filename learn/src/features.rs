@@ -88,17 +88,39 @@ pub enum Prior {
     None,
     /// [`unicycle_prior`]: the states a unicycle reaches driving the call's 10 commanded controls exactly.
     Unicycle,
+    /// The unicycle prior times [`fade_weight`] of the commanded speed: whole at low speed, where the car turns
+    /// on its kinematic radius and the unicycle is nearly exact, nothing from [`FADE_TO_MPS`] up, where the tires
+    /// slip and the network predicts everything itself (the unicycle prior made the fast tracking worse,
+    /// docs/training.md "The faded unicycle prior").
+    #[serde(rename = "faded-unicycle")]
+    FadedUnicycle,
+}
+
+/// [`Prior::FadedUnicycle`]'s weight is 1 up to this mean commanded speed [m/s] ...
+pub const FADE_FROM_MPS: f32 = 1.5;
+/// ... and falls linearly to 0 at this one.
+pub const FADE_TO_MPS: f32 = 3.0;
+
+/// [`Prior::FadedUnicycle`]'s weight of one call: `clamp((FADE_TO - vbar) / (FADE_TO - FADE_FROM), 0, 1)`, `vbar` the
+/// mean `|v|` of the call's 10 commanded controls (`controls`: 20 floats, `v, omega` pairs). The exported graph
+/// computes the same (`onnx_export`).
+pub fn fade_weight(controls: &[f32]) -> f32 {
+    let vbar = controls.iter().step_by(CONTROL_DIM).map(|v| v.abs()).sum::<f32>() / CHUNK as f32;
+    ((FADE_TO_MPS - vbar) / (FADE_TO_MPS - FADE_FROM_MPS)).clamp(0.0, 1.0)
 }
 
 impl Prior {
     /// Adds the prior's 10 states for one call's commanded `controls` (20 floats: what an FKD row holds at
     /// `CONTROLS`) to the output row `y` (60 floats).
     pub fn add(self, controls: &[f32], y: &mut [f32]) {
-        if self == Prior::Unicycle {
-            let mut p = [0f32; FKD_OUT];
-            unicycle_prior(controls, &mut p);
-            y.iter_mut().zip(p).for_each(|(v, q)| *v += q);
-        }
+        let weight = match self {
+            Prior::None => return,
+            Prior::Unicycle => 1.0,
+            Prior::FadedUnicycle => fade_weight(controls),
+        };
+        let mut p = [0f32; FKD_OUT];
+        unicycle_prior(controls, &mut p);
+        y.iter_mut().zip(p).for_each(|(v, q)| *v += weight * q);
     }
 
     /// The `prior` metadata value written with a model (descriptive).
@@ -106,6 +128,10 @@ impl Prior {
         match self {
             Prior::None => "none",
             Prior::Unicycle => "unicycle: the output adds the states a unicycle reaches on the 10 commanded controls",
+            Prior::FadedUnicycle => {
+                "faded-unicycle: the output adds the unicycle's states on the 10 commanded controls, weighted 1 up to a \
+                 mean commanded speed of 1.5 m/s, falling linearly to 0 at 3 m/s"
+            }
         }
     }
 }
@@ -245,6 +271,28 @@ mod tests {
         c2[1] = 0.0;
         unicycle_prior(&c2, &mut out);
         assert_eq!(&out[..STATE_DIM], &[0.1, 0.0, 0.0, 2.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn the_faded_prior_is_whole_at_low_speed_and_gone_at_high_speed() {
+        let at = |v: f32| -> Vec<f32> { (0..CHUNK).flat_map(|_| [v, 1.0f32]).collect() };
+        assert_eq!(fade_weight(&at(1.0)), 1.0);
+        assert_eq!(fade_weight(&at(-1.5)), 1.0, "reversing slowly is kinematic too");
+        assert!((fade_weight(&at(2.25)) - 0.5).abs() < 1e-6);
+        assert_eq!((fade_weight(&at(3.0)), fade_weight(&at(6.0))), (0.0, 0.0));
+        // The mean commanded speed decides: half the steps at 1.5, half at 3 -> 2.25 m/s.
+        let mixed: Vec<f32> = (0..CHUNK).flat_map(|i| [if i < CHUNK / 2 { 1.5f32 } else { 3.0 }, 0.0]).collect();
+        assert!((fade_weight(&mixed) - 0.5).abs() < 1e-6);
+        // add(): the unicycle's states times the weight, nothing added at speed.
+        let (mut whole, mut faded, mut fast) = ([0f32; FKD_OUT], [0f32; FKD_OUT], [0f32; FKD_OUT]);
+        Prior::Unicycle.add(&at(2.25), &mut whole);
+        Prior::FadedUnicycle.add(&at(2.25), &mut faded);
+        assert!(whole[FKD_OUT - STATE_DIM] > 1.0, "{whole:?}");
+        for (w, f) in whole.iter().zip(faded) {
+            assert!((0.5 * w - f).abs() < 1e-6, "{w} {f}");
+        }
+        Prior::FadedUnicycle.add(&at(4.0), &mut fast);
+        assert!(fast.iter().all(|&v| v == 0.0));
     }
 
     #[test]

@@ -269,6 +269,32 @@ fn unicycle_nodes(init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>) -> &'
     "prior.states"
 }
 
+/// [`Prior::FadedUnicycle`]: `states` (the unicycle's, `[batch, 60]`) times [`crate::features::fade_weight`] of each
+/// row's commanded speeds (`prior.v`, `[batch, 10]`), the same arithmetic.
+fn fade_nodes(init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>, states: &str) -> &'static str {
+    use crate::features::{FADE_FROM_MPS, FADE_TO_MPS};
+    use crate::model::CHUNK;
+    init.extend([
+        tensor("prior.mean_of_steps", &[CHUNK, 1], &[1.0 / CHUNK as f32; CHUNK]),
+        tensor("prior.fade_to", &[1], &[FADE_TO_MPS]),
+        tensor("prior.fade_per_mps", &[1], &[1.0 / (FADE_TO_MPS - FADE_FROM_MPS)]),
+        tensor("prior.fade_min", &[], &[0.0]),
+        tensor("prior.fade_max", &[], &[1.0]),
+    ]);
+    nodes.extend([
+        node("Abs", "prior.speed", &["prior.v"], "prior.speed", vec![]),
+        node("MatMul", "prior.mean_speed", &["prior.speed", "prior.mean_of_steps"], "prior.mean_speed", vec![]),
+        node("Sub", "prior.below_fade_to", &["prior.fade_to", "prior.mean_speed"], "prior.below_fade_to", vec![]),
+        node("Mul", "prior.fade_ramp", &["prior.below_fade_to", "prior.fade_per_mps"], "prior.fade_ramp", vec![]),
+        node("Clip", FADE_NODE, &["prior.fade_ramp", "prior.fade_min", "prior.fade_max"], FADE_NODE, vec![]),
+        node("Mul", "prior.faded_states", &[states, FADE_NODE], "prior.faded_states", vec![]),
+    ]);
+    "prior.faded_states"
+}
+
+/// The node whose presence marks a [`Prior::FadedUnicycle`] graph (read back by [`read_weights`]).
+const FADE_NODE: &str = "prior.fade";
+
 fn batch_input(name: &str, width: usize) -> ValueInfoProto {
     let dims = vec![
         Dimension { value: Some(dimension::Value::DimParam(BATCH_DIM.into())) },
@@ -360,7 +386,10 @@ pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Mode
         nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], OUTPUT_NAME, vec![]));
     } else {
         nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], "y_network", vec![]));
-        let p = unicycle_nodes(&mut init, &mut nodes);
+        let mut p = unicycle_nodes(&mut init, &mut nodes);
+        if w.prior == Prior::FadedUnicycle {
+            p = fade_nodes(&mut init, &mut nodes, p);
+        }
         nodes.push(node("Add", "prior_add", &["y_network", p], OUTPUT_NAME, vec![]));
     }
 
@@ -375,7 +404,11 @@ pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Mode
         doc_string: format!(
             "MLP {} (ReLU), normalization inside the graph{}",
             sizes.join(" -> "),
-            if w.prior == Prior::None { "" } else { ", plus the unicycle prior of the commanded controls" }
+            match w.prior {
+                Prior::None => "",
+                Prior::Unicycle => ", plus the unicycle prior of the commanded controls",
+                Prior::FadedUnicycle => ", plus the unicycle prior of the commanded controls, faded out with speed",
+            }
         ),
         graph: Some(GraphProto {
             node: nodes,
@@ -467,7 +500,11 @@ fn weights_of(m: &ModelProto, path: &str) -> Result<MlpWeights, ExportError> {
         in_std: floats("in_std")?.1,
         out_mean: floats("out_mean")?.1,
         out_std: floats("out_std")?.1,
-        prior: if g.node.iter().any(|n| n.name == "prior_add") { Prior::Unicycle } else { Prior::None },
+        prior: match (g.node.iter().any(|n| n.name == "prior_add"), g.node.iter().any(|n| n.name == FADE_NODE)) {
+            (false, _) => Prior::None,
+            (true, false) => Prior::Unicycle,
+            (true, true) => Prior::FadedUnicycle,
+        },
     };
     w.validate().map_err(err)?;
     Ok(w)
@@ -557,7 +594,7 @@ mod tests {
 
     #[test]
     fn weights_read_back_from_the_bytes_with_their_prior() {
-        for prior in [Prior::None, Prior::Unicycle] {
+        for prior in [Prior::None, Prior::Unicycle, Prior::FadedUnicycle] {
             let mut w = random_mlp(&[80, 16, 16, 60], 3);
             w.prior = prior;
             let bytes = export_onnx(&w, &[]).unwrap();

@@ -1717,9 +1717,12 @@ mod tests {
     fn the_native_step_has_candles_loss_and_gradients() {
         let mut rng = rand::rngs::StdRng::seed_from_u64(17);
         let rows = random_rows(&mut rng, 37);
-        for (layout, prior) in
-            [(FkdLayout::V1, Prior::None), (FkdLayout::V2, Prior::None), (FkdLayout::V2, Prior::Unicycle)]
-        {
+        for (layout, prior) in [
+            (FkdLayout::V1, Prior::None),
+            (FkdLayout::V2, Prior::None),
+            (FkdLayout::V2, Prior::Unicycle),
+            (FkdLayout::V1, Prior::FadedUnicycle),
+        ] {
             let norm = Normalization { prior, ..random_norm(&mut rng, layout.inputs(), FKD_OUT) };
             let net = random_net(&mut rng, norm, 48, 3, 0.9);
             let inv: Vec<f32> = fkd_loss_scale(&net.norm).iter().map(|v| 1.0 / v).collect();

@@ -147,24 +147,38 @@ fn the_exported_file_passes_the_onnx_checker_and_python_onnxruntime() {
 fn a_model_with_the_unicycle_prior_computes_it_in_the_graph() {
     need_ort();
     let dir = temp_dir("prior");
-    for layout in [FkdLayout::V1, FkdLayout::V2] {
+    for (layout, prior) in
+        [(FkdLayout::V1, Prior::Unicycle), (FkdLayout::V2, Prior::Unicycle), (FkdLayout::V1, Prior::FadedUnicycle)]
+    {
         let plain = random_mlp(&[layout.inputs(), 16, FKD_OUT], 12);
-        let w = MlpWeights { prior: Prior::Unicycle, ..plain.clone() };
+        let w = MlpWeights { prior, ..plain.clone() };
         let model = export(&dir, "prior.onnx", &w, &fkd_metadata_for(layout));
         let mut m = OnnxFkd::load(&model).unwrap();
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
-        let rows = random_rows(&mut rng, 41, layout.inputs());
+        let mut rows = random_rows(&mut rng, 41, layout.inputs());
+        // Row r's commanded speeds scaled by r / 16: mean |v| from 0 to about 3.8 m/s, across the fade.
+        for (r, x) in rows.chunks_exact_mut(layout.inputs()).enumerate() {
+            x[features::CONTROLS].iter_mut().step_by(2).for_each(|v| *v *= r as f32 / 16.0);
+        }
+        let mut weights = Vec::new();
         let got = m.forward_rows(&rows).unwrap().to_vec();
         for (x, y) in rows.chunks_exact(layout.inputs()).zip(got.chunks_exact(FKD_OUT)) {
-            let mut prior = [0f32; FKD_OUT];
-            features::unicycle_prior(&x[features::CONTROLS], &mut prior);
-            for ((g, e), (n, p)) in y.iter().zip(w.forward(x)).zip(plain.forward(x).into_iter().zip(prior)) {
-                assert!(close(*g as f64, e as f64, 1e-4), "{layout:?}: ort {g}, reference {e}");
+            let mut unicycle = [0f32; FKD_OUT];
+            features::unicycle_prior(&x[features::CONTROLS], &mut unicycle);
+            let k = if prior == Prior::FadedUnicycle { features::fade_weight(&x[features::CONTROLS]) } else { 1.0 };
+            weights.push(k);
+            for ((g, e), (n, p)) in y.iter().zip(w.forward(x)).zip(plain.forward(x).into_iter().zip(unicycle)) {
+                assert!(close(*g as f64, e as f64, 1e-4), "{layout:?} {prior:?}: ort {g}, reference {e}");
                 assert!(
-                    close(e as f64, (n + p) as f64, 1e-5),
-                    "{layout:?}: the reference is the network plus the prior"
+                    close(e as f64, (n + k * p) as f64, 1e-5),
+                    "{layout:?} {prior:?}: the reference is the network plus the prior"
                 );
             }
+        }
+        if prior == Prior::FadedUnicycle {
+            // The rows cover the whole prior, none of it, and the ramp between.
+            let n = |f: fn(f32) -> bool| weights.iter().filter(|&&k| f(k)).count();
+            assert!(n(|k| k == 1.0) > 5 && n(|k| k == 0.0) > 5 && n(|k| k > 0.0 && k < 1.0) > 5, "{weights:?}");
         }
         // The independent checker (full shape inference) and Python onnxruntime agree.
         let (ok, so, se) = onnx_check(&dir, &model, &w, &rows);

@@ -76,7 +76,8 @@ struct Args {
     layout: Option<FkdLayout>,
     /// What the FKD adds to its network's output: unicycle = the states a unicycle reaches on the commanded
     /// controls, so the network learns only the residual (docs/training.md "Priors": half the error at
-    /// 1.5 m/s); none = the paper's (the network's output is the prediction).
+    /// 1.5 m/s); faded-unicycle = that prior whole up to a mean commanded speed of 1.5 m/s, none from 3 m/s;
+    /// none = the paper's (the network's output is the prediction).
     /// Default unicycle (with --init, the initial model's).
     #[arg(long, value_enum)]
     prior: Option<Prior>,
