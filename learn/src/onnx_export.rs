@@ -349,81 +349,161 @@ pub fn check_weights(w: &MlpWeights) -> Result<(), ExportError> {
 /// The ONNX model of `w` with `metadata` as its `metadata_props`, as a [`ModelProto`].
 pub fn model_proto(w: &MlpWeights, metadata: &[(String, String)]) -> Result<ModelProto, ExportError> {
     check_weights(w)?;
+    check_metadata(metadata)?;
+    let (mut init, mut nodes) = (Vec::new(), Vec::new());
+    let out = if w.prior == Prior::None { OUTPUT_NAME } else { "y_network" };
+    network_nodes(w, "", out, &mut init, &mut nodes);
+    prior_nodes(w.prior, &mut init, &mut nodes);
+    let sizes: Vec<String> =
+        std::iter::once(w.inputs()).chain(w.layers.iter().map(|l| l.outputs)).map(|n| n.to_string()).collect();
+    let doc = format!("MLP {} (ReLU), normalization inside the graph{}", sizes.join(" -> "), prior_doc(w.prior));
+    Ok(graph_model(w, "mlp", doc, init, nodes, metadata))
+}
+
+/// The ONNX model of an ensemble: every member's network (its own normalization: members may be trained on
+/// different splits) on the same input, the output the mean of theirs, plus the members' common prior
+/// (`output = mean_k net_k(x) + prior(x)`, the mean of the members' predictions). Member `k`'s initializers and
+/// nodes are named as a single model's with the prefix `member{k}.` ([`read_members`] reads them back). The
+/// members must share their input and output widths and their prior; at least two.
+pub fn ensemble_proto(members: &[MlpWeights], metadata: &[(String, String)]) -> Result<ModelProto, ExportError> {
+    if members.len() < 2 {
+        return Err(ExportError::Weights(format!("an ensemble needs at least 2 members, got {}", members.len())));
+    }
+    let w0 = &members[0];
+    for (k, w) in members.iter().enumerate() {
+        check_weights(w).map_err(|e| ExportError::Weights(format!("member {k}: {e}")))?;
+        if (w.inputs(), w.outputs(), w.prior) != (w0.inputs(), w0.outputs(), w0.prior) {
+            return Err(ExportError::Weights(format!(
+                "member {k} is {} -> {} with prior {:?}, member 0 {} -> {} with prior {:?}: the members of an ensemble \
+                 must share their inputs, outputs and prior",
+                w.inputs(),
+                w.outputs(),
+                w.prior,
+                w0.inputs(),
+                w0.outputs(),
+                w0.prior
+            )));
+        }
+    }
+    check_metadata(metadata)?;
+    let (mut init, mut nodes) = (Vec::new(), Vec::new());
+    let outs: Vec<String> = (0..members.len()).map(|k| format!("member{k}.y_network")).collect();
+    for (k, w) in members.iter().enumerate() {
+        network_nodes(w, &format!("member{k}."), &outs[k], &mut init, &mut nodes);
+    }
+    init.push(tensor(ENSEMBLE_SCALE, &[1], &[1.0 / members.len() as f32]));
+    let refs: Vec<&str> = outs.iter().map(|s| s.as_str()).collect();
+    nodes.push(node("Sum", "ensemble.sum", &refs, "ensemble.sum", vec![]));
+    let out = if w0.prior == Prior::None { OUTPUT_NAME } else { "y_network" };
+    nodes.push(node("Mul", ENSEMBLE_MEAN, &["ensemble.sum", ENSEMBLE_SCALE], out, vec![]));
+    prior_nodes(w0.prior, &mut init, &mut nodes);
+    let hidden: Vec<String> = w0.layers.iter().map(|l| l.outputs.to_string()).collect();
+    let doc = format!(
+        "mean of {} MLPs {} -> {} (ReLU), each with its normalization inside the graph{}",
+        members.len(),
+        w0.inputs(),
+        hidden.join(" -> "),
+        prior_doc(w0.prior)
+    );
+    Ok(graph_model(w0, "ensemble", doc, init, nodes, metadata))
+}
+
+/// The node that averages an ensemble's members (its presence marks an ensemble) and its constant.
+const ENSEMBLE_MEAN: &str = "ensemble.mean";
+const ENSEMBLE_SCALE: &str = "ensemble.one_over_members";
+
+fn check_metadata(metadata: &[(String, String)]) -> Result<(), ExportError> {
     for (i, (k, _)) in metadata.iter().enumerate() {
         if metadata[..i].iter().any(|(k2, _)| k2 == k) {
             return Err(ExportError::DuplicateMetadata(k.clone()));
         }
     }
+    Ok(())
+}
+
+/// One network's initializers and nodes, named with the prefix `p` (empty for a single model), from the graph
+/// input to `out`: normalization, the layers, denormalization (no prior).
+fn network_nodes(w: &MlpWeights, p: &str, out: &str, init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>) {
     let (ni, no) = (w.inputs(), w.outputs());
-    let mut init = vec![
-        tensor("in_mean", &[ni], &w.in_mean),
-        tensor("in_std", &[ni], &w.in_std),
-        tensor("out_std", &[no], &w.out_std),
-        tensor("out_mean", &[no], &w.out_mean),
-    ];
-    let mut nodes = vec![
-        node("Sub", "normalize_sub", &[INPUT_NAME, "in_mean"], "x_centered", vec![]),
-        node("Div", "normalize_div", &["x_centered", "in_std"], "x_normalized", vec![]),
-    ];
-    let mut h = "x_normalized".to_string();
+    let n = |s: &str| format!("{p}{s}");
+    init.extend([
+        tensor(&n("in_mean"), &[ni], &w.in_mean),
+        tensor(&n("in_std"), &[ni], &w.in_std),
+        tensor(&n("out_std"), &[no], &w.out_std),
+        tensor(&n("out_mean"), &[no], &w.out_mean),
+    ]);
+    nodes.push(node("Sub", &n("normalize_sub"), &[INPUT_NAME, &n("in_mean")], &n("x_centered"), vec![]));
+    nodes.push(node("Div", &n("normalize_div"), &[&n("x_centered"), &n("in_std")], &n("x_normalized"), vec![]));
+    let mut h = n("x_normalized");
     let last = w.layers.len() - 1;
     for (i, l) in w.layers.iter().enumerate() {
-        let (wn, bn) = (format!("layer{i}.weight"), format!("layer{i}.bias"));
+        let (wn, bn) = (n(&format!("layer{i}.weight")), n(&format!("layer{i}.bias")));
         init.push(tensor(&wn, &[l.outputs, l.inputs], &l.weight));
         init.push(tensor(&bn, &[l.outputs], &l.bias));
-        let y = if i == last { "y_normalized".to_string() } else { format!("layer{i}.linear") };
-        nodes.push(node("Gemm", &format!("layer{i}.gemm"), &[&h, &wn, &bn], &y, vec![int_attr("transB", 1)]));
+        let y = if i == last { n("y_normalized") } else { n(&format!("layer{i}.linear")) };
+        nodes.push(node("Gemm", &n(&format!("layer{i}.gemm")), &[&h, &wn, &bn], &y, vec![int_attr("transB", 1)]));
         h = if i == last {
             y
         } else {
-            let a = format!("layer{i}.relu");
+            let a = n(&format!("layer{i}.relu"));
             nodes.push(node("Relu", &a, &[&y], &a, vec![]));
             a
         };
     }
-    nodes.push(node("Mul", "denormalize_mul", &[&h, "out_std"], "y_scaled", vec![]));
-    if w.prior == Prior::None {
-        nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], OUTPUT_NAME, vec![]));
-    } else {
-        nodes.push(node("Add", "denormalize_add", &["y_scaled", "out_mean"], "y_network", vec![]));
-        let mut p = unicycle_nodes(&mut init, &mut nodes);
-        if w.prior == Prior::FadedUnicycle {
-            p = fade_nodes(&mut init, &mut nodes, p);
-        }
-        nodes.push(node("Add", "prior_add", &["y_network", p], OUTPUT_NAME, vec![]));
-    }
+    nodes.push(node("Mul", &n("denormalize_mul"), &[&h, &n("out_std")], &n("y_scaled"), vec![]));
+    nodes.push(node("Add", &n("denormalize_add"), &[&n("y_scaled"), &n("out_mean")], out, vec![]));
+}
 
-    let sizes: Vec<String> =
-        std::iter::once(ni).chain(w.layers.iter().map(|l| l.outputs)).map(|n| n.to_string()).collect();
-    Ok(ModelProto {
+/// `prior`'s nodes: `output = y_network + prior(input)` (nothing for [`Prior::None`], whose network writes the
+/// output itself).
+fn prior_nodes(prior: Prior, init: &mut Vec<TensorProto>, nodes: &mut Vec<NodeProto>) {
+    if prior == Prior::None {
+        return;
+    }
+    let mut p = unicycle_nodes(init, nodes);
+    if prior == Prior::FadedUnicycle {
+        p = fade_nodes(init, nodes, p);
+    }
+    nodes.push(node("Add", "prior_add", &["y_network", p], OUTPUT_NAME, vec![]));
+}
+
+fn prior_doc(prior: Prior) -> &'static str {
+    match prior {
+        Prior::None => "",
+        Prior::Unicycle => ", plus the unicycle prior of the commanded controls",
+        Prior::FadedUnicycle => ", plus the unicycle prior of the commanded controls, faded out with speed",
+    }
+}
+
+fn graph_model(
+    w: &MlpWeights,
+    name: &str,
+    doc: String,
+    init: Vec<TensorProto>,
+    nodes: Vec<NodeProto>,
+    metadata: &[(String, String)],
+) -> ModelProto {
+    ModelProto {
         ir_version: IR_VERSION,
         producer_name: "fkd-learn".into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         domain: String::new(),
         model_version: 1,
-        doc_string: format!(
-            "MLP {} (ReLU), normalization inside the graph{}",
-            sizes.join(" -> "),
-            match w.prior {
-                Prior::None => "",
-                Prior::Unicycle => ", plus the unicycle prior of the commanded controls",
-                Prior::FadedUnicycle => ", plus the unicycle prior of the commanded controls, faded out with speed",
-            }
-        ),
+        doc_string: doc,
         graph: Some(GraphProto {
             node: nodes,
-            name: "mlp".into(),
+            name: name.into(),
             initializer: init,
             doc_string: String::new(),
-            input: vec![batch_input(INPUT_NAME, ni)],
-            output: vec![batch_input(OUTPUT_NAME, no)],
+            input: vec![batch_input(INPUT_NAME, w.inputs())],
+            output: vec![batch_input(OUTPUT_NAME, w.outputs())],
         }),
         opset_import: vec![OperatorSetIdProto { domain: String::new(), version: OPSET }],
         metadata_props: metadata
             .iter()
             .map(|(k, v)| StringStringEntryProto { key: k.clone(), value: v.clone() })
             .collect(),
-    })
+    }
 }
 
 /// The ONNX model of `w` as bytes (the content of a `.onnx` file).
@@ -433,20 +513,43 @@ pub fn export_onnx(w: &MlpWeights, metadata: &[(String, String)]) -> Result<Vec<
 
 /// [`export_onnx`] to a file (written to `<path>.tmp` first, then renamed: a reader never sees half a model).
 pub fn write_onnx(path: impl AsRef<Path>, w: &MlpWeights, metadata: &[(String, String)]) -> Result<(), ExportError> {
-    let path = path.as_ref();
-    let bytes = export_onnx(w, metadata)?;
+    write_bytes(path.as_ref(), &export_onnx(w, metadata)?)
+}
+
+fn write_bytes(path: &Path, bytes: &[u8]) -> Result<(), ExportError> {
     let io = |source| ExportError::Io { path: path.display().to_string(), source };
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
-    std::fs::write(&tmp, &bytes).map_err(io)?;
+    std::fs::write(&tmp, bytes).map_err(io)?;
     std::fs::rename(&tmp, path).map_err(io)
 }
 
 /// The weights of an MLP this module wrote, read back from the ONNX bytes (the inverse of [`export_onnx`]):
 /// the normalization and layer initializers by name, the prior from the graph (a `prior_add` node). `path`
-/// only names the model in errors. For training on from a model (`fkd-train --init`).
+/// only names the model in errors. For training on from a model (`fkd-train --init`). An ensemble
+/// ([`ensemble_proto`]) is refused by name: [`read_members`] reads it.
 pub fn read_weights(bytes: &[u8], path: &str) -> Result<MlpWeights, ExportError> {
-    weights_of(&decode(bytes, path)?, path)
+    single(read_members(bytes, path)?, path)
+}
+
+/// The networks of a model this module wrote: one for a single MLP, the members in order for an ensemble
+/// ([`ensemble_proto`]).
+pub fn read_members(bytes: &[u8], path: &str) -> Result<Vec<MlpWeights>, ExportError> {
+    members_of(&decode(bytes, path)?, path)
+}
+
+fn single(mut members: Vec<MlpWeights>, path: &str) -> Result<MlpWeights, ExportError> {
+    if members.len() != 1 {
+        return Err(ExportError::Read {
+            path: path.to_string(),
+            reason: format!(
+                "it is an ensemble of {} networks (fkd-export --ensemble), and this takes one network: pass one of \
+                 the members' models",
+                members.len()
+            ),
+        });
+    }
+    Ok(members.remove(0))
 }
 
 /// [`read_weights`] of a file.
@@ -457,10 +560,17 @@ pub fn read_onnx(path: impl AsRef<Path>) -> Result<MlpWeights, ExportError> {
 /// [`read_onnx`] and the model's metadata (`metadata_props`, in file order), e.g. to carry a model's description
 /// over to a model made from it (`fkd-export --blend`).
 pub fn read_onnx_with_metadata(path: impl AsRef<Path>) -> Result<(MlpWeights, Vec<(String, String)>), ExportError> {
+    let display = path.as_ref().display().to_string();
+    let (members, meta) = read_members_onnx(path)?;
+    Ok((single(members, &display)?, meta))
+}
+
+/// [`read_members`] of a file, and its metadata (`metadata_props`, in file order).
+pub fn read_members_onnx(path: impl AsRef<Path>) -> Result<(Vec<MlpWeights>, Vec<(String, String)>), ExportError> {
     let (file, path) = (path.as_ref(), path.as_ref().display().to_string());
     let bytes = std::fs::read(file).map_err(|e| ExportError::Read { path: path.clone(), reason: e.to_string() })?;
     let m = decode(&bytes, &path)?;
-    let w = weights_of(&m, &path)?;
+    let w = members_of(&m, &path)?;
     Ok((w, m.metadata_props.into_iter().map(|p| (p.key, p.value)).collect()))
 }
 
@@ -469,10 +579,29 @@ fn decode(bytes: &[u8], path: &str) -> Result<ModelProto, ExportError> {
         .map_err(|e| ExportError::Read { path: path.to_string(), reason: format!("not an ONNX model ({e})") })
 }
 
-fn weights_of(m: &ModelProto, path: &str) -> Result<MlpWeights, ExportError> {
+fn members_of(m: &ModelProto, path: &str) -> Result<Vec<MlpWeights>, ExportError> {
+    let g = m.graph.as_ref().ok_or_else(|| ExportError::Read { path: path.to_string(), reason: "no graph".into() })?;
+    if !g.node.iter().any(|n| n.name == ENSEMBLE_MEAN) {
+        return Ok(vec![weights_of(g, "", path)?]);
+    }
+    let mut members = Vec::new();
+    while g.initializer.iter().any(|t| t.name == format!("member{}.in_mean", members.len())) {
+        members.push(weights_of(g, &format!("member{}.", members.len()), path)?);
+    }
+    if members.len() < 2 {
+        return Err(ExportError::Read {
+            path: path.to_string(),
+            reason: format!("an ensemble graph with {} member(s) (`member<k>.in_mean`)", members.len()),
+        });
+    }
+    Ok(members)
+}
+
+/// The network whose initializers are named with the prefix `p`.
+fn weights_of(g: &GraphProto, p: &str, path: &str) -> Result<MlpWeights, ExportError> {
     let err = |reason: String| ExportError::Read { path: path.to_string(), reason };
-    let g = m.graph.as_ref().ok_or_else(|| err("no graph".into()))?;
     let floats = |name: &str| -> Result<(Vec<usize>, Vec<f32>), ExportError> {
+        let name = format!("{p}{name}");
         let t = g.initializer.iter().find(|t| t.name == name).ok_or_else(|| err(format!("no initializer `{name}`")))?;
         if t.data_type != FLOAT || t.raw_data.len() % 4 != 0 {
             return Err(err(format!("initializer `{name}` is not raw f32 data (data type {})", t.data_type)));
@@ -485,12 +614,12 @@ fn weights_of(m: &ModelProto, path: &str) -> Result<MlpWeights, ExportError> {
         Ok((dims, v))
     };
     let mut layers = Vec::new();
-    while g.initializer.iter().any(|t| t.name == format!("layer{}.weight", layers.len())) {
+    while g.initializer.iter().any(|t| t.name == format!("{p}layer{}.weight", layers.len())) {
         let i = layers.len();
         let (dims, weight) = floats(&format!("layer{i}.weight"))?;
         let (_, bias) = floats(&format!("layer{i}.bias"))?;
         if dims.len() != 2 {
-            return Err(err(format!("layer{i}.weight has dims {dims:?}, expected [outputs, inputs]")));
+            return Err(err(format!("{p}layer{i}.weight has dims {dims:?}, expected [outputs, inputs]")));
         }
         layers.push(Dense { inputs: dims[1], outputs: dims[0], weight, bias });
     }
@@ -506,8 +635,27 @@ fn weights_of(m: &ModelProto, path: &str) -> Result<MlpWeights, ExportError> {
             (true, true) => Prior::FadedUnicycle,
         },
     };
-    w.validate().map_err(err)?;
+    w.validate().map_err(|e| err(format!("{p}{e}")))?;
     Ok(w)
+}
+
+/// The reference forward pass of an ensemble ([`ensemble_proto`]) on one row: the mean of the members'.
+pub fn ensemble_forward(members: &[MlpWeights], x: &[f32]) -> Vec<f32> {
+    let mut y = vec![0f32; members.first().map_or(0, |w| w.outputs())];
+    for w in members {
+        y.iter_mut().zip(w.forward(x)).for_each(|(a, b)| *a += b);
+    }
+    y.iter_mut().for_each(|a| *a /= members.len() as f32);
+    y
+}
+
+/// [`ensemble_proto`] to a file (through `<path>.tmp`, like [`write_onnx`]).
+pub fn write_ensemble_onnx(
+    path: impl AsRef<Path>,
+    members: &[MlpWeights],
+    metadata: &[(String, String)],
+) -> Result<(), ExportError> {
+    write_bytes(path.as_ref(), &ensemble_proto(members, metadata)?.encode_to_vec())
 }
 
 /// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:
@@ -670,6 +818,18 @@ pub fn export_trained(
     ikd: Option<&MlpWeights>,
     summary: &serde_json::Value,
 ) -> Result<(std::path::PathBuf, Option<std::path::PathBuf>), ExportError> {
+    export_trained_members(dir, std::slice::from_ref(fkd), ikd, summary)
+}
+
+/// [`export_trained`] of an FKD of one or more members: more than one is written as their ensemble
+/// ([`ensemble_proto`]), with the metadata of one plus `ensemble` (the number of members).
+pub fn export_trained_members(
+    dir: &Path,
+    fkds: &[MlpWeights],
+    ikd: Option<&MlpWeights>,
+    summary: &serde_json::Value,
+) -> Result<(std::path::PathBuf, Option<std::path::PathBuf>), ExportError> {
+    let fkd = fkds.first().ok_or_else(|| ExportError::Weights("no FKD to export".into()))?;
     let out = (dir.join("fkd.onnx"), dir.join("ikd.onnx"));
     // The layout follows from the network's input width (v1: 80, v2: 100 with the past controls).
     let layout = crate::features::FkdLayout::from_inputs(fkd.inputs()).ok_or_else(|| {
@@ -683,7 +843,12 @@ pub fn export_trained(
     let mut meta = crate::onnx_model::fkd_metadata_for(layout);
     meta.push(("prior".into(), fkd.prior.metadata().into()));
     meta.extend(training_metadata(summary, "fkd"));
-    write_onnx(&out.0, fkd, &meta)?;
+    if fkds.len() == 1 {
+        write_onnx(&out.0, fkd, &meta)?;
+    } else {
+        meta.push(("ensemble".into(), serde_json::json!({ "members": fkds.len() }).to_string()));
+        write_ensemble_onnx(&out.0, fkds, &meta)?;
+    }
     let Some(ikd) = ikd else { return Ok((out.0, None)) };
     let mut meta = crate::onnx_model::ikd_metadata();
     meta.extend(training_metadata(summary, "ikd"));

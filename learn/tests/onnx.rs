@@ -104,8 +104,19 @@ fn ort_matches_the_reference_forward_pass_batches_1_and_41() {
 /// Runs `learn/tests/onnx_check.py` on `model` with `rows` (`w.inputs()` wide) and `w`'s reference outputs:
 /// (success, stdout, stderr).
 fn onnx_check(dir: &Path, model: &Path, w: &MlpWeights, rows: &[f32]) -> (bool, String, String) {
-    let rows2: Vec<Vec<f32>> = rows.chunks(w.inputs()).map(<[f32]>::to_vec).collect();
-    let expected: Vec<Vec<f32>> = rows2.iter().map(|r| w.forward(r)).collect();
+    onnx_check_with(dir, model, w.inputs(), rows, |r| w.forward(r))
+}
+
+/// [`onnx_check`] against the outputs of `reference` (`width` inputs a row).
+fn onnx_check_with(
+    dir: &Path,
+    model: &Path,
+    width: usize,
+    rows: &[f32],
+    reference: impl Fn(&[f32]) -> Vec<f32>,
+) -> (bool, String, String) {
+    let rows2: Vec<Vec<f32>> = rows.chunks(width).map(<[f32]>::to_vec).collect();
+    let expected: Vec<Vec<f32>> = rows2.iter().map(|r| reference(r)).collect();
     let io = dir.join("io.json");
     std::fs::write(&io, serde_json::json!({"rows": rows2, "expected": expected, "tol": 1e-4}).to_string()).unwrap();
     let out = Command::new(repo_root().join(".venv/bin/python3"))
@@ -190,6 +201,59 @@ fn a_model_with_the_unicycle_prior_computes_it_in_the_graph() {
             .unwrap_err()
             .to_string();
     assert!(e.contains("prior needs an FKD"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn an_ensemble_predicts_the_mean_of_its_members_and_reads_back() {
+    need_ort();
+    let dir = temp_dir("ensemble");
+    for (layout, prior) in [(FkdLayout::V1, Prior::None), (FkdLayout::V2, Prior::FadedUnicycle)] {
+        // Three members with their own weights and normalizations (as if trained on different splits).
+        let members: Vec<MlpWeights> =
+            (0..3).map(|k| MlpWeights { prior, ..random_mlp(&[layout.inputs(), 16, 16, FKD_OUT], 20 + k) }).collect();
+        let model = dir.join("ensemble.onnx");
+        onnx_export::write_ensemble_onnx(&model, &members, &fkd_metadata_for(layout)).unwrap();
+        let mut m = OnnxFkd::load(&model).unwrap();
+        assert_eq!(m.layout(), layout);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+        let rows = random_rows(&mut rng, 41, layout.inputs());
+        let got = m.forward_rows(&rows).unwrap().to_vec();
+        let mut off_member0 = 0f64;
+        for (x, y) in rows.chunks_exact(layout.inputs()).zip(got.chunks_exact(FKD_OUT)) {
+            let want = onnx_export::ensemble_forward(&members, x);
+            let by_hand: Vec<f32> =
+                (0..FKD_OUT).map(|j| members.iter().map(|w| w.forward(x)[j]).sum::<f32>() / 3.0).collect();
+            for ((g, e), h) in y.iter().zip(&want).zip(&by_hand) {
+                assert!(close(*g as f64, *e as f64, 1e-4), "{layout:?} {prior:?}: ort {g}, reference {e}");
+                assert!(close(*e as f64, *h as f64, 1e-5), "the reference is the members' mean");
+            }
+            off_member0 = off_member0.max(
+                y.iter().zip(members[0].forward(x)).map(|(a, b)| (*a as f64 - b as f64).abs()).fold(0.0, f64::max),
+            );
+        }
+        assert!(off_member0 > 1e-2, "the ensemble is not member 0 alone ({off_member0})");
+        let (ok, so, se) =
+            onnx_check_with(&dir, &model, layout.inputs(), &rows, |x| onnx_export::ensemble_forward(&members, x));
+        assert!(ok && so.contains("41 rows match the reference"), "{layout:?}: onnx_check.py:\n{so}\n{se}");
+        // The members read back exactly, in order; what takes one network refuses the ensemble by name.
+        let (back, _) = onnx_export::read_members_onnx(&model).unwrap();
+        assert_eq!(back, members);
+        let e = onnx_export::read_onnx(&model).unwrap_err().to_string();
+        assert!(e.contains("ensemble of 3 networks") && e.contains("ensemble.onnx"), "{e}");
+        // A single model reads back as one member.
+        let single = export(&dir, "single.onnx", &members[1], &fkd_metadata_for(layout));
+        assert_eq!(onnx_export::read_members_onnx(&single).unwrap().0, vec![members[1].clone()]);
+    }
+    // Members that do not match, and an ensemble of one, are refused by name.
+    let a = random_mlp(&[FKD_IN, 8, FKD_OUT], 1);
+    let b = MlpWeights { prior: Prior::Unicycle, ..random_mlp(&[FKD_IN, 8, FKD_OUT], 2) };
+    let e = onnx_export::ensemble_proto(&[a.clone(), b], &[]).unwrap_err().to_string();
+    assert!(e.contains("member 1") && e.contains("must share their inputs, outputs and prior"), "{e}");
+    let c = random_mlp(&[FkdLayout::V2.inputs(), 8, FKD_OUT], 3);
+    assert!(onnx_export::ensemble_proto(&[a.clone(), c], &[]).unwrap_err().to_string().contains("member 1"));
+    let e = onnx_export::ensemble_proto(&[a], &[]).unwrap_err().to_string();
+    assert!(e.contains("at least 2 members, got 1"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

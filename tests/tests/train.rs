@@ -139,8 +139,81 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
     let bad = blend(&a.join("ikd.onnx"), &c.join("bad.onnx"));
     assert!(!bad.status.success() && stderr(&bad).contains("differ in size"), "{}", stderr(&bad));
 
+    // An ensemble: a member from another initialization on the same split (--init-seed), the two written as
+    // one model (fkd-export --ensemble), fine-tuned member by member (--init), blended member by member, and
+    // rewritten from its JSON (fkd-export --dir).
+    let e = temp_path("train_e");
+    let oe = train(&[&rec], &e, &[&tiny[..], &["--init-seed", "1", "--fkd-only"]].concat());
+    assert!(oe.status.success(), "{}", stderr(&oe));
+    let fe: serde_json::Value = serde_json::from_str(&read(&e, "fkd_weights.json")).unwrap();
+    assert_eq!(fe["in_mean"], fkd["in_mean"], "the same split, so the same normalization");
+    assert_ne!(fe["layers"], fkd["layers"], "another initialization");
+    let se: serde_json::Value = serde_json::from_str(&read(&e, "summary.json")).unwrap();
+    assert_eq!(se["data"]["val_windows"], sa["data"]["val_windows"], "the same validation windows");
+    let ens = e.join("ensemble.onnx");
+    let ox = Command::new(bin("fkd-export"))
+        .arg("--ensemble")
+        .arg(&init)
+        .arg(e.join("fkd.onnx"))
+        .arg("--out")
+        .arg(&ens)
+        .output()
+        .unwrap();
+    assert!(ox.status.success(), "{}", stderr(&ox));
+    assert!(OnnxFkd::load(&ens).is_ok(), "the ensemble loads as an FKD");
+    let members = |p: &Path| fkd_learn::onnx_export::read_members_onnx(p).unwrap().0;
+    assert_eq!(members(&ens).len(), 2);
+    let f = temp_path("train_f");
+    let of = train(
+        &[&rec],
+        &f,
+        &["--init", ens.to_str().unwrap(), "--init-epochs", "2", "--segment-s", "15", "--fkd-only", "--quiet"],
+    );
+    assert!(of.status.success(), "{}", stderr(&of));
+    let (before, after) = (members(&ens), members(&f.join("fkd.onnx")));
+    assert_eq!(after.len(), 2, "a fine-tuned ensemble is an ensemble");
+    for k in 0..2 {
+        assert_eq!(after[k].in_mean, before[k].in_mean, "member {k} keeps its normalization");
+        assert_ne!(after[k].layers[0].weight, before[k].layers[0].weight, "member {k} was fine-tuned");
+    }
+    let sf: serde_json::Value = serde_json::from_str(&read(&f, "summary.json")).unwrap();
+    assert_eq!(sf["ensemble_members"].as_u64(), Some(2));
+    let fb = f.join("blend.onnx");
+    let obf = Command::new(bin("fkd-export"))
+        .arg("--blend")
+        .arg(&ens)
+        .arg(f.join("fkd.onnx"))
+        .arg("--out")
+        .arg(&fb)
+        .output()
+        .unwrap();
+    assert!(obf.status.success(), "{}", stderr(&obf));
+    let wb = members(&fb);
+    assert!(
+        (wb[1].layers[0].weight[7] - (before[1].layers[0].weight[7] + after[1].layers[0].weight[7]) / 2.0).abs() < 1e-6
+    );
+    let bad =
+        Command::new(bin("fkd-export")).arg("--blend").arg(&init).arg(&ens).arg("--out").arg(&fb).output().unwrap();
+    assert!(!bad.status.success() && stderr(&bad).contains("1 and 2 networks"), "{}", stderr(&bad));
+    std::fs::remove_file(f.join("fkd.onnx")).unwrap();
+    let od = Command::new(bin("fkd-export")).arg("--dir").arg(&f).output().unwrap();
+    assert!(od.status.success(), "{}", stderr(&od));
+    assert_eq!(members(&f.join("fkd.onnx")), after, "fkd-export --dir rewrites the ensemble");
+    let bad =
+        Command::new(bin("fkd-export")).arg("--ensemble").arg(&ens).arg(&init).arg("--out").arg(&fb).output().unwrap();
+    assert!(!bad.status.success() && stderr(&bad).contains("already an ensemble"), "{}", stderr(&bad));
+    // --member: one member as a model of its own.
+    let one = f.join("member1.onnx");
+    let om = Command::new(bin("fkd-export")).args(["--member", "1"]).arg(&ens).arg("--out").arg(&one).output().unwrap();
+    assert!(om.status.success(), "{}", stderr(&om));
+    assert_eq!(members(&one), vec![before[1].clone()]);
+    assert!(OnnxFkd::load(&one).is_ok());
+    let bad =
+        Command::new(bin("fkd-export")).args(["--member", "2"]).arg(&ens).arg("--out").arg(&one).output().unwrap();
+    assert!(!bad.status.success() && stderr(&bad).contains("from 0 to 1"), "{}", stderr(&bad));
+
     exported_models_match_candle_on_the_validation_windows(&rec, &a);
-    for p in [&rec, &a, &b, &c] {
+    for p in [&rec, &a, &b, &c, &e, &f] {
         let _ = std::fs::remove_dir_all(p);
         let _ = std::fs::remove_file(p);
     }

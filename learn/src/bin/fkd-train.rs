@@ -5,7 +5,7 @@ use std::path::PathBuf;
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
 use fkd_learn::features::{FkdLayout, Prior};
-use fkd_learn::onnx_export::{export_trained, read_onnx};
+use fkd_learn::onnx_export::{export_trained_members, read_members_onnx};
 use fkd_learn::train::{train_from, Backend, TrainConfig, TrainSummary};
 
 #[derive(Parser, Debug)]
@@ -33,6 +33,11 @@ struct Args {
     /// Seed of the split, the initialization and the batch order.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Seed of the initializations and the batch order only (default: --seed); the split stays --seed's.
+    /// Models trained on the same data and --seed with different --init-seed share their validation windows
+    /// and normalization: the members of an ensemble (fkd-export --ensemble).
+    #[arg(long, value_name = "N")]
+    init_seed: Option<u64>,
     /// Width of each hidden layer (default 256; with --init, the initial model's).
     #[arg(long)]
     hidden: Option<usize>,
@@ -42,7 +47,8 @@ struct Args {
     /// Start the FKD from this trained model (ONNX, written by fkd-train or fkd-export) instead of a fresh
     /// initialization, and train it on the --data: fine-tuning, e.g. the shipped model on your own car's
     /// recordings (docs/training.md). Its size, layout, prior and normalization are kept; --layout, --prior,
-    /// --hidden and --layers, if given, must agree with it.
+    /// --hidden and --layers, if given, must agree with it. An ensemble (fkd-export --ensemble) is fine-tuned
+    /// member by member (each costs the fine-tuning again) and written as an ensemble.
     #[arg(long, value_name = "MODEL.onnx")]
     init: Option<PathBuf>,
     /// With --init: the FKD's fine-tuning epochs (the IKD, trained afresh, keeps --epochs).
@@ -129,10 +135,12 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     };
     // With --init, the size, layout and prior are the initial model's; given ones must agree
     // (train_from names a difference).
-    let init = match &a.init {
-        Some(p) => Some(read_onnx(p)?),
-        None => None,
+    // An ensemble (fkd-export --ensemble) is fine-tuned member by member.
+    let init_members = match &a.init {
+        Some(p) => read_members_onnx(p)?.0,
+        None => Vec::new(),
     };
+    let init = init_members.first().cloned();
     let (hidden, layers, layout, prior) = match &init {
         Some(w) => (
             a.hidden.unwrap_or(w.layers[0].outputs),
@@ -154,7 +162,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         lr: a.lr,
         lr_final: a.lr_final,
         batch: a.batch,
-        seed: a.seed,
+        seed: a.init_seed.unwrap_or(a.seed),
         fkd_layout: layout,
         prior,
         max_grad_norm: a.max_grad_norm,
@@ -189,11 +197,37 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     );
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let t = train_from(&ds, &tcfg, init.as_ref())?;
+    // The ensemble's other members, each fine-tuned from itself on the same batches' data (FKD only; its own
+    // batch order, --seed + k).
+    let mut fkds = vec![t.fkd.clone()];
+    let mut member_summaries = Vec::new();
+    for (k, w) in init_members.iter().enumerate().skip(1) {
+        eprintln!(
+            "fkd-train: fine-tuning member {k} of the {} in {}",
+            init_members.len(),
+            a.init.as_ref().unwrap().display()
+        );
+        let cfg = TrainConfig { ikd: false, seed: tcfg.seed.wrapping_add(k as u64), ..tcfg.clone() };
+        let tk = train_from(&ds, &cfg, Some(w))?;
+        fkds.push(tk.fkd);
+        member_summaries.push(serde_json::to_value(&tk.summary)?);
+    }
     let write = |name: &str, json: String| -> Result<(), String> {
         let p = a.out.join(name);
         std::fs::write(&p, json).map_err(|e| format!("{}: {e}", p.display()))
     };
     write("fkd_weights.json", serde_json::to_string(&t.fkd)?)?;
+    for (k, w) in fkds.iter().enumerate().skip(1) {
+        write(&format!("fkd_member{k}_weights.json"), serde_json::to_string(w)?)?;
+    }
+    // An earlier run's members here must not join this model (fkd-export --dir reads them).
+    for k in fkds.len().. {
+        let p = a.out.join(format!("fkd_member{k}_weights.json"));
+        if !p.exists() {
+            break;
+        }
+        std::fs::remove_file(&p).map_err(|e| format!("{}: {e}", p.display()))?;
+    }
     match &t.ikd {
         Some(ikd) => write("ikd_weights.json", serde_json::to_string(ikd)?)?,
         None => {
@@ -206,9 +240,23 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
         }
     }
-    write("summary.json", serde_json::to_string_pretty(&t.summary)?)?;
-    let (f, i) = export_trained(&a.out, &t.fkd, t.ikd.as_ref(), &serde_json::to_value(&t.summary)?)?;
+    let mut summary = serde_json::to_value(&t.summary)?;
+    if !member_summaries.is_empty() {
+        // The figures above are member 0's; the ensemble's own: fkd-evaluate --model DIR/fkd.onnx.
+        summary["ensemble_members"] = serde_json::Value::from(fkds.len());
+        summary["members_after_0"] = serde_json::Value::from(member_summaries);
+    }
+    write("summary.json", serde_json::to_string_pretty(&summary)?)?;
+    let (f, i) = export_trained_members(&a.out, &fkds, t.ikd.as_ref(), &summary)?;
     report(&t.summary);
+    if fkds.len() > 1 {
+        eprintln!(
+            "fkd-train: the FKD is an ensemble of {} members, each fine-tuned (the figures above are member 0's; \
+             fkd-evaluate --model {} gives the ensemble's)",
+            fkds.len(),
+            f.display()
+        );
+    }
     match i {
         Some(i) => eprintln!(
             "fkd-train: wrote {}/{{fkd_weights,ikd_weights,summary}}.json, {} and {}",
