@@ -51,6 +51,14 @@ def model_summary(fn):
     md = {p.key: p.value for p in m.metadata_props}
     out = [f"`{fn}` ({os.path.getsize(fn) / 1e6:.1f} MB)"]
     try:
+        ens = json.loads(md["ensemble"]) if "ensemble" in md else None
+        if ens is not None:
+            n = ens.get("members")
+            n = len(n) if isinstance(n, list) else n
+            out.append(
+                f"an ensemble of {n} networks, the mean of their predictions (docs/onnx.md \"Ensembles\"); the "
+                "training figures that follow are member 0's (docs/training.md \"Ensembles\" has the ensemble's)"
+            )
         td = json.loads(md.get("training_data", "{}"))
         tc = json.loads(md.get("training_config", "{}"))
         out.append(
@@ -363,12 +371,23 @@ def model_bands():
         return []
 
 
+def is_ensemble():
+    try:
+        import onnx
+
+        return any(p.key == "ensemble" for p in onnx.load(MODEL_FILE).metadata_props)
+    except Exception:  # noqa: BLE001
+        return False
+
+
 def model_bands_text():
     bands = model_bands()
     if not bands:
         return ""
     return (
-        " The model's own validation error (1 s open loop, median / p90 position) grows with speed: "
+        " The model's own validation error (1 s open loop, median / p90 position"
+        + (", member 0's for an ensemble" if is_ensemble() else "")
+        + ") grows with speed: "
         + ", ".join(f"{b}: {m:.3f} / {p:.3f} m" for b, m, p, _ in bands)
         + "; its fastest band is open-ended, and how much of the 30 min of random teleop lies at the friction limit "
         "is not measured here."
