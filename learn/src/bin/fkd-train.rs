@@ -197,8 +197,8 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     );
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
     let t = train_from(&ds, &tcfg, init.as_ref())?;
-    // The ensemble's other members, each fine-tuned from itself on the same batches' data (FKD only; its own
-    // batch order, --seed + k).
+    // The ensemble's other members, each fine-tuned from itself on the same data and split (FKD only; member k's
+    // batch order from the training seed + k).
     let mut fkds = vec![t.fkd.clone()];
     let mut member_summaries = Vec::new();
     for (k, w) in init_members.iter().enumerate().skip(1) {
