@@ -17,7 +17,8 @@ use fkd_learn::onnx_export::{export_trained_members, read_members_onnx, write_en
 --out FILE: the FKD whose weights are (1 - alpha) FROM + alpha TO, for a model TO fine-tuned from FROM (fkd-train \
 --init FROM): the two share their normalization, so the blend lies between them (docs/training.md \"The halfway \
 blend\"). With --ensemble M1 M2 ... --out FILE: one FKD whose prediction is the mean of the members' (each \
-network with its own normalization, in one graph: the same ONNX contract; docs/training.md \"Ensembles\")"
+network with its own normalization, in one graph: the same ONNX contract; docs/training.md \"Ensembles\"). With --member K ENSEMBLE --out FILE: member K \
+of an ensemble as a model of its own"
 )]
 struct Args {
     /// A training output directory (fkd-train --out).
@@ -40,7 +41,8 @@ struct Args {
     #[arg(long, default_value_t = 0.5, requires = "blend")]
     alpha: f32,
     /// With --blend: the model to write (its metadata is TO's, plus `blend`: FROM, TO and alpha). With
-    /// --ensemble: the model to write (its metadata is the first member's, plus `ensemble`: the members).
+    /// --ensemble: the model to write (its metadata is the first member's, plus `ensemble`: the members). With
+    /// --member: the member's model (the ensemble's metadata, plus `member_of`).
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
 }
