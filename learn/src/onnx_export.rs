@@ -658,6 +658,28 @@ pub fn write_ensemble_onnx(
     write_bytes(path.as_ref(), &ensemble_proto(members, metadata)?.encode_to_vec())
 }
 
+/// One network as [`write_onnx`] writes it, several as their ensemble ([`write_ensemble_onnx`]).
+pub fn write_members_onnx(
+    path: impl AsRef<Path>,
+    members: &[MlpWeights],
+    metadata: &[(String, String)],
+) -> Result<(), ExportError> {
+    match members {
+        [one] => write_onnx(path, one, metadata),
+        _ => write_ensemble_onnx(path, members, metadata),
+    }
+}
+
+/// The value of an ensemble's `ensemble` metadata key: its number of members and, where known, the models they
+/// came from.
+pub fn ensemble_metadata(members: usize, from: &[String]) -> String {
+    let mut v = serde_json::json!({ "members": members });
+    if !from.is_empty() {
+        v["from"] = serde_json::json!(from);
+    }
+    v.to_string()
+}
+
 /// A seeded MLP with random weights (He-uniform) and random normalization, `sizes[0] -> ... -> sizes[last]`:
 /// for tests and benchmarks of the export and the runtime.
 pub fn random_mlp(sizes: &[usize], seed: u64) -> MlpWeights {
@@ -843,12 +865,10 @@ pub fn export_trained_members(
     let mut meta = crate::onnx_model::fkd_metadata_for(layout);
     meta.push(("prior".into(), fkd.prior.metadata().into()));
     meta.extend(training_metadata(summary, "fkd"));
-    if fkds.len() == 1 {
-        write_onnx(&out.0, fkd, &meta)?;
-    } else {
-        meta.push(("ensemble".into(), serde_json::json!({ "members": fkds.len() }).to_string()));
-        write_ensemble_onnx(&out.0, fkds, &meta)?;
+    if fkds.len() > 1 {
+        meta.push(("ensemble".into(), ensemble_metadata(fkds.len(), &[])));
     }
+    write_members_onnx(&out.0, fkds, &meta)?;
     let Some(ikd) = ikd else { return Ok((out.0, None)) };
     let mut meta = crate::onnx_model::ikd_metadata();
     meta.extend(training_metadata(summary, "ikd"));

@@ -53,10 +53,8 @@ def model_summary(fn):
     try:
         ens = json.loads(md["ensemble"]) if "ensemble" in md else None
         if ens is not None:
-            n = ens.get("members")
-            n = len(n) if isinstance(n, list) else n
             out.append(
-                f"an ensemble of {n} networks, the mean of their predictions (docs/onnx.md \"Ensembles\"); the "
+                f"an ensemble of {ens.get('members')} networks, the mean of their predictions (docs/onnx.md \"Ensembles\"); the "
                 "training figures that follow are member 0's (docs/training.md \"Ensembles\" has the ensemble's)"
             )
         td = json.loads(md.get("training_data", "{}"))

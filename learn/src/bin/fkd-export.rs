@@ -6,7 +6,9 @@ use std::path::PathBuf;
 
 use clap::Parser;
 use fkd_learn::mlp::MlpWeights;
-use fkd_learn::onnx_export::{export_trained_members, read_members_onnx, write_ensemble_onnx, write_onnx};
+use fkd_learn::onnx_export::{
+    ensemble_metadata, export_trained_members, read_members_onnx, write_ensemble_onnx, write_members_onnx, write_onnx,
+};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -41,7 +43,7 @@ struct Args {
     #[arg(long, default_value_t = 0.5, requires = "blend")]
     alpha: f32,
     /// With --blend: the model to write (its metadata is TO's, plus `blend`: FROM, TO and alpha). With
-    /// --ensemble: the model to write (its metadata is the first member's, plus `ensemble`: the members). With
+    /// --ensemble: the model to write (its metadata is the first member's, plus `ensemble`: their number and files). With
     /// --member: the member's model (the ensemble's metadata, plus `member_of`).
     #[arg(long, value_name = "FILE")]
     out: Option<PathBuf>,
@@ -112,11 +114,7 @@ fn blend(from: &PathBuf, to: &PathBuf, alpha: f32, out: &PathBuf) -> Result<(), 
     let note =
         serde_json::json!({ "from": from.display().to_string(), "to": to.display().to_string(), "alpha": alpha });
     meta.push(("blend".into(), note.to_string()));
-    match w.as_slice() {
-        [one] => write_onnx(out, one, &meta),
-        members => write_ensemble_onnx(out, members, &meta),
-    }
-    .map_err(|e| e.to_string())?;
+    write_members_onnx(out, &w, &meta).map_err(|e| e.to_string())?;
     eprintln!(
         "fkd-export: wrote {} = {:.3} x {} + {alpha:.3} x {}{}",
         out.display(),
@@ -147,7 +145,7 @@ fn ensemble(paths: &[PathBuf], out: &PathBuf) -> Result<(), String> {
     }
     let mut meta: Vec<(String, String)> = meta.into_iter().filter(|(k, _)| k != "blend" && k != "ensemble").collect();
     let names: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
-    meta.push(("ensemble".into(), serde_json::json!({ "members": names }).to_string()));
+    meta.push(("ensemble".into(), ensemble_metadata(members.len(), &names)));
     write_ensemble_onnx(out, &members, &meta).map_err(|e| format!("--ensemble: {e}"))?;
     eprintln!("fkd-export: wrote {}: the mean of {} FKDs ({})", out.display(), members.len(), names.join(", "));
     Ok(())
