@@ -172,7 +172,21 @@ pub struct LeadTrial {
     pub epsilon_s: f64,
     /// [`lead_score`] of the runs: `None` when one of them did not complete its laps.
     pub score_m: Option<f64>,
+    /// The highest steering high-frequency RMS over the runs [rad/s].
+    pub steer_hf_max_radps: f64,
+    /// `steer_hf_max_radps` over the lowest one among the scored leads (the smoothest lead): how much more this
+    /// lead steers at high frequency than it ([`lead_hf_ratios`]; `None` when no lead is scored).
+    pub steer_hf_ratio: Option<f64>,
     pub runs: Vec<FollowRun>,
+}
+
+impl LeadTrial {
+    /// A trial of lead `epsilon_s` with its runs, scored by [`lead_score`] (ratio unset: [`lead_hf_ratios`]).
+    pub fn new(epsilon_s: f64, runs: Vec<FollowRun>, max_steer_hf_radps: f64) -> Self {
+        let score_m = lead_score(&runs, max_steer_hf_radps);
+        let steer_hf_max_radps = runs.iter().map(|r| r.outcome.steer_hf_rms_radps).fold(f64::NAN, f64::max);
+        Self { epsilon_s, score_m, steer_hf_max_radps, steer_hf_ratio: None, runs }
+    }
 }
 
 /// A lead's score: the mean over the runs of each run's worst lap's Hausdorff distance [m]; `None` when there
@@ -192,29 +206,48 @@ pub fn lead_score(runs: &[FollowRun], max_steer_hf_radps: f64) -> Option<f64> {
     Some(sum / runs.len() as f64)
 }
 
-/// The lead to drive with, as an index into `trials` (lead [s], score): the lowest score, except that the
-/// configured lead `current_s`, when tried and eligible, is kept unless the best score is lower than its own by
-/// more than the fraction `margin` (a change of lead has to buy something). `None` when no lead is eligible.
-pub fn choose_lead(trials: &[(f64, Option<f64>)], current_s: f64, margin: f64) -> Option<usize> {
-    let (best, best_score) =
-        trials.iter().enumerate().filter_map(|(i, &(_, s))| s.map(|s| (i, s))).min_by(|a, b| a.1.total_cmp(&b.1))?;
-    let current = trials.iter().position(|&(e, s)| (e - current_s).abs() < 1e-9 && s.is_some());
-    match current {
-        Some(c) if trials[c].1.is_some_and(|s| s <= best_score * (1.0 + margin)) => Some(c),
+/// Sets each trial's `steer_hf_ratio`: its steering HF max over the lowest one among the scored trials.
+pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
+    let smoothest = trials
+        .iter()
+        .filter(|t| t.score_m.is_some() && t.steer_hf_max_radps.is_finite())
+        .map(|t| t.steer_hf_max_radps)
+        .fold(f64::INFINITY, f64::min);
+    for t in trials.iter_mut() {
+        t.steer_hf_ratio = smoothest.is_finite().then(|| t.steer_hf_max_radps / smoothest.max(1e-9));
+    }
+}
+
+/// The lead to drive with, as an index into `trials`: among the scored leads whose steering HF max is at most
+/// `max_hf_ratio` times the smoothest lead's (a lead that tracks these paths better only by steering harder is
+/// near the edge of weaving, and weaves on sharper ones: docs/training.md "A stability margin for the lead"),
+/// the lowest score, except that the configured lead `current_s`, when it is one of them, is kept unless the
+/// best score is lower than its own by more than the fraction `margin` (a change of lead has to buy something).
+/// `None` when no lead is eligible.
+pub fn choose_lead(trials: &[LeadTrial], current_s: f64, margin: f64, max_hf_ratio: f64) -> Option<usize> {
+    let eligible = |t: &LeadTrial| t.score_m.filter(|_| t.steer_hf_ratio.is_some_and(|r| r <= max_hf_ratio));
+    let (best, best_score) = trials
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| eligible(t).map(|s| (i, s)))
+        .min_by(|a, b| a.1.total_cmp(&b.1))?;
+    let current = trials.iter().position(|t| (t.epsilon_s - current_s).abs() < 1e-9);
+    match current.and_then(|c| eligible(&trials[c]).map(|s| (c, s))) {
+        Some((c, s)) if s <= best_score * (1.0 + margin) => Some(c),
         _ => Some(best),
     }
 }
 
 /// The Markdown table of a lead sweep: one row per lead, the chosen and the configured one marked.
-pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64) -> String {
+pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64, max_hf_ratio: f64) -> String {
     let mut s = String::from(
-        "| lead ε [s] | mean worst-lap Hausdorff [m] | worst run [m] | steering HF max [rad/s] | runs completed | |\n\
-         |---|---|---|---|---|---|\n",
+        "| lead ε [s] | mean worst-lap Hausdorff [m] | worst run [m] | steering HF max [rad/s] | × the smoothest lead's \
+         | runs completed | |\n|---|---|---|---|---|---|---|\n",
     );
     for (i, t) in trials.iter().enumerate() {
         let worst =
             t.runs.iter().filter_map(|r| r.worst_hausdorff_m.filter(|_| r.status == "ok")).fold(f64::NAN, f64::max);
-        let hf = t.runs.iter().map(|r| r.outcome.steer_hf_rms_radps).fold(f64::NAN, f64::max);
+        let hf = t.steer_hf_max_radps;
         let ok = t.runs.iter().filter(|r| r.status == "ok").count();
         let mut mark = Vec::new();
         if Some(i) == chosen {
@@ -223,12 +256,16 @@ pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64
         if (t.epsilon_s - current_s).abs() < 1e-9 {
             mark.push("configured");
         }
+        if t.score_m.is_some() && t.steer_hf_ratio.is_some_and(|r| r > max_hf_ratio) {
+            mark.push("steers harder: not eligible");
+        }
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {ok} of {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {ok} of {} | {} |\n",
             t.epsilon_s,
             t.score_m.map_or("-".into(), |v| format!("{v:.4}")),
             f3(worst),
             if hf.is_finite() { format!("{hf:.2}") } else { String::new() },
+            t.steer_hf_ratio.map_or(String::new(), |r| format!("{r:.2}")),
             t.runs.len(),
             mark.join(", ")
         ));
@@ -817,27 +854,64 @@ mod tests {
         assert_eq!(lead_score(&[weave], 1.0), None);
     }
 
+    /// A scored trial of lead `e` with one run of Hausdorff `h` [m] (`None`: lost) and steering HF `hf` [rad/s].
+    fn trial(e: f64, h: Option<f64>, hf: f64) -> LeadTrial {
+        let mut r = lead_run(if h.is_some() { "ok" } else { "failed" }, h.unwrap_or(0.9));
+        r.outcome.steer_hf_rms_radps = hf;
+        LeadTrial::new(e, vec![r], f64::INFINITY)
+    }
+
+    fn choose(mut t: Vec<LeadTrial>, current_s: f64, margin: f64, ratio: f64) -> Option<usize> {
+        lead_hf_ratios(&mut t);
+        choose_lead(&t, current_s, margin, ratio)
+    }
+
     #[test]
     fn the_configured_lead_is_kept_unless_another_is_clearly_better() {
-        let t = [(0.05, Some(0.0300)), (0.075, Some(0.0305)), (0.1, None)];
+        let t = || vec![trial(0.05, Some(0.0300), 0.4), trial(0.075, Some(0.0305), 0.4), trial(0.1, None, 0.4)];
         // 0.05 is better by 1.6 %, within a 2 % margin: keep the configured 0.075.
-        assert_eq!(choose_lead(&t, 0.075, 0.02), Some(1));
+        assert_eq!(choose(t(), 0.075, 0.02, 1.2), Some(1));
         // Without the margin, or with 0.05 better by more, the best is chosen.
-        assert_eq!(choose_lead(&t, 0.075, 0.0), Some(0));
-        assert_eq!(choose_lead(&[(0.05, Some(0.020)), (0.075, Some(0.030))], 0.075, 0.02), Some(0));
-        // A configured lead that was not tried, or lost the path, does not count.
-        assert_eq!(choose_lead(&t, 0.0625, 0.02), Some(0));
-        assert_eq!(choose_lead(&t, 0.1, 0.5), Some(0));
-        assert_eq!(choose_lead(&[(0.05, None), (0.1, None)], 0.05, 0.02), None);
-        let md = lead_markdown(
-            &[
-                LeadTrial { epsilon_s: 0.05, score_m: Some(0.03), runs: vec![lead_run("ok", 0.03)] },
-                LeadTrial { epsilon_s: 0.1, score_m: None, runs: vec![lead_run("failed", 0.9)] },
-            ],
-            Some(0),
-            0.1,
+        assert_eq!(choose(t(), 0.075, 0.0, 1.2), Some(0));
+        assert_eq!(
+            choose(vec![trial(0.05, Some(0.020), 0.4), trial(0.075, Some(0.030), 0.4)], 0.075, 0.02, 1.2),
+            Some(0)
         );
-        assert!(md.contains("| 0.05 | 0.0300 | 0.030 |") && md.contains("1 of 1 | **chosen** |"), "{md}");
+        // A configured lead that was not tried, or lost the path, does not count.
+        assert_eq!(choose(t(), 0.0625, 0.02, 1.2), Some(0));
+        assert_eq!(choose(t(), 0.1, 0.5, 1.2), Some(0));
+        assert_eq!(choose(vec![trial(0.05, None, 0.4), trial(0.1, None, 0.4)], 0.05, 0.02, 1.2), None);
+        let mut tr = vec![trial(0.05, Some(0.03), 0.4), trial(0.1, None, 0.9)];
+        lead_hf_ratios(&mut tr);
+        let md = lead_markdown(&tr, Some(0), 0.1, 1.2);
+        assert!(md.contains("| 0.05 | 0.0300 | 0.030 | 0.40 | 1.00 |") && md.contains("1 of 1 | **chosen** |"), "{md}");
         assert!(md.contains("| 0.1 | - |") && md.contains("0 of 1 | configured |"), "{md}");
+    }
+
+    #[test]
+    fn a_lead_that_tracks_better_only_by_steering_harder_is_not_chosen() {
+        // Car 572's fine-tuned model in its deployment check (stop 41): 0.0375 s scored 17 % below the configured
+        // 0.075 s with 1.31 times its steering HF, and weaved on the rounded rectangle at 2.5 m/s (0.182 m).
+        let t = || {
+            vec![
+                trial(0.0375, Some(0.0131), 0.55),
+                trial(0.05, Some(0.0157), 0.42),
+                trial(0.075, Some(0.0157), 0.42),
+                trial(0.1125, Some(0.0229), 0.42),
+            ]
+        };
+        assert_eq!(choose(t(), 0.075, 0.02, 1.2), Some(2), "the stability margin keeps the configured lead");
+        assert_eq!(choose(t(), 0.075, 0.02, 1.4), Some(0), "a looser margin lets the harder-steering lead in");
+        // Better tracking with smoother steering (car 571's pattern) is still taken.
+        let smooth = vec![trial(0.0375, Some(0.0124), 0.38), trial(0.075, Some(0.0163), 0.48)];
+        assert_eq!(choose(smooth, 0.075, 0.02, 1.2), Some(0));
+        // The smoothest lead is measured among the scored ones only: a lost lead's low HF does not count, and a
+        // configured lead that steers too hard is not kept.
+        let mut t = vec![trial(0.05, Some(0.020), 0.50), trial(0.075, Some(0.019), 0.70), trial(0.1, None, 0.1)];
+        lead_hf_ratios(&mut t);
+        assert_eq!(t[0].steer_hf_ratio, Some(1.0));
+        assert!((t[1].steer_hf_ratio.unwrap() - 1.4).abs() < 1e-12);
+        assert_eq!(choose_lead(&t, 0.075, 0.02, 1.2), Some(0));
+        assert!(lead_markdown(&t, Some(0), 0.075, 1.2).contains("configured, steers harder: not eligible"));
     }
 }

@@ -114,9 +114,9 @@ fn quick_connect_reaches_the_goal() {
 
 #[test]
 fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_its_run() {
-    // fkd-eval lead with the bicycle optimizer (cheap) at three leads: a lead whose run does not complete is never
-    // chosen, the best score is unless the configured 0.075 s is within 2 % of it, and the chosen lead's
-    // override file drives that very run again.
+    // fkd-eval lead with the bicycle optimizer (cheap) at three leads: a lead whose run does not complete, or that
+    // steers harder than 1.2 times the smoothest lead, is never chosen; the best score among the others is, unless
+    // the configured 0.075 s is within 2 % of it; and the chosen lead's override file drives that very run again.
     let out = out_dir("lead");
     let o = out.to_str().unwrap();
     let common = ["--paths", "paths/rounded_rectangle.csv", "--speeds", "2.0", "--out", o];
@@ -127,20 +127,28 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
     let trials = json["trials"].as_array().unwrap();
     assert_eq!(trials.len(), 3);
     assert_eq!(json["configured_epsilon_s"], 0.075);
+    // The stability margin: a lead steering harder than 1.2 times the smoothest scored lead is not eligible.
+    let hf_max = |t: &serde_json::Value| {
+        t["runs"].as_array().unwrap().iter().map(|r| r["steer_hf_rms_radps"].as_f64().unwrap()).fold(0.0, f64::max)
+    };
+    let smoothest = trials.iter().filter(|t| !t["score_m"].is_null()).map(hf_max).fold(f64::INFINITY, f64::min);
+    assert_eq!(json["max_steer_hf_ratio"], 1.2);
     let mut best: Option<(f64, f64)> = None;
     for t in trials {
         let runs = t["runs"].as_array().unwrap();
         assert_eq!(runs.len(), 1);
         let (e, ok) = (t["epsilon_s"].as_f64().unwrap(), runs[0]["status"] == "ok");
         assert_eq!(t["score_m"].is_null(), !ok, "{e}: a lead is scored when its run completed");
-        if let Some(s) = t["score_m"].as_f64() {
+        let ratio = t["steer_hf_ratio"].as_f64().unwrap();
+        assert!((ratio - hf_max(t) / smoothest).abs() < 1e-9, "{e}: {ratio}");
+        if let Some(s) = t["score_m"].as_f64().filter(|_| ratio <= 1.2) {
             assert_eq!(Some(s), runs[0]["worst_hausdorff_m"].as_f64());
             best = Some(best.map_or((e, s), |b| if s < b.1 { (e, s) } else { b }));
         }
     }
-    let (best_e, best_s) = best.expect("the configured lead completes its lap");
-    let configured = trials[1]["score_m"].as_f64().unwrap();
-    let expect = if configured <= best_s * 1.02 { 0.075 } else { best_e };
+    let (best_e, best_s) = best.expect("the smoothest lead that completes its lap is eligible");
+    let configured = trials[1]["score_m"].as_f64().filter(|_| trials[1]["steer_hf_ratio"].as_f64() <= Some(1.2));
+    let expect = if configured.is_some_and(|c| c <= best_s * 1.02) { 0.075 } else { best_e };
     let chosen = json["chosen_epsilon_s"].as_f64().unwrap();
     assert_eq!(chosen, expect, "{json}");
     assert!(String::from_utf8_lossy(&stdout.stdout).contains(&format!("lead {chosen} s")));
@@ -165,5 +173,13 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("--leads: -0.1"), "{err}");
+    let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
+        .current_dir(repo())
+        .args([&["lead", "--controller", "optim-bicycle", "--max-steer-hf-ratio", "0.5"][..], &common].concat())
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("--max-steer-hf-ratio 0.5") && err.contains(">= 1"), "{err}");
     let _ = std::fs::remove_dir_all(&out);
 }

@@ -11,7 +11,7 @@ use fkd_common::config::ConfigFile;
 use fkd_tools::closed_loop::Controller;
 use fkd_tools::eval::{
     choose_lead, connect_all, connect_csv, connect_markdown, fitness, follow_all, follow_laps_csv, follow_markdown,
-    lead_markdown, lead_score, ConnectSpec, FitnessBounds, FollowRun, FollowSpec, LeadTrial,
+    lead_hf_ratios, lead_markdown, ConnectSpec, FitnessBounds, FollowRun, FollowSpec, LeadTrial,
 };
 use fkd_updater::UpdaterConfig;
 
@@ -40,9 +40,9 @@ enum Cmd {
     Connect(ConnectArgs),
     /// The updater lead ([updater] epsilon_s) for a model on a car: one controller drives the paths at the
     /// speeds once per lead; the lead with the lowest mean worst-lap Hausdorff distance (every run completed,
-    /// none weaving beyond --max-steer-hf) is
-    /// written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. Exit status 3 when
-    /// no lead completes every run.
+    /// none weaving beyond --max-steer-hf, steering HF at most --max-steer-hf-ratio times the smoothest lead's)
+    /// is written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. Exit status 3
+    /// when no lead completes every run.
     Lead(LeadArgs),
 }
 
@@ -139,6 +139,10 @@ struct LeadArgs {
     /// fraction.
     #[arg(long, default_value_t = 0.02)]
     margin: f64,
+    /// A lead whose steering HF max is above this many times the smoothest lead's is never chosen (a stability
+    /// margin: a lead that tracks these paths better only by steering harder weaves on sharper ones).
+    #[arg(long, value_name = "RATIO", default_value_t = 1.2)]
+    max_steer_hf_ratio: f64,
     #[command(flatten)]
     common: Common,
 }
@@ -341,6 +345,9 @@ fn lead(a: LeadArgs) -> Res<()> {
     if !(a.margin.is_finite() && a.margin >= 0.0) {
         return Err(format!("--margin {}: expected a fraction >= 0", a.margin).into());
     }
+    if !(a.max_steer_hf_ratio.is_finite() && a.max_steer_hf_ratio >= 1.0) {
+        return Err(format!("--max-steer-hf-ratio {}: expected a ratio >= 1", a.max_steer_hf_ratio).into());
+    }
     let current_s = cfg.section::<UpdaterConfig>("updater")?.epsilon_s;
     let spec = FollowSpec {
         controllers: controllers(std::slice::from_ref(&a.controller), &a.common)?,
@@ -364,18 +371,19 @@ fn lead(a: LeadArgs) -> Res<()> {
             let n = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
             eprintln!("fkd-eval lead {e} s {}", progress_line(n, per, r));
         })?;
-        let score_m = lead_score(&runs, a.max_steer_hf.unwrap_or(f64::INFINITY));
+        let t = LeadTrial::new(e, runs, a.max_steer_hf.unwrap_or(f64::INFINITY));
         eprintln!(
-            "fkd-eval lead {e} s: {}",
-            score_m.map_or("a run did not complete its laps or weaved: not eligible".into(), |s| format!(
+            "fkd-eval lead {e} s: {}, steering HF max {:.2} rad/s",
+            t.score_m.map_or("a run did not complete its laps or weaved: not eligible".into(), |s| format!(
                 "mean worst-lap Hausdorff {s:.4} m"
-            ))
+            )),
+            t.steer_hf_max_radps
         );
-        trials.push(LeadTrial { epsilon_s: e, score_m, runs });
+        trials.push(t);
     }
     let wall_s = wall.elapsed().as_secs_f64();
-    let scores: Vec<(f64, Option<f64>)> = trials.iter().map(|t| (t.epsilon_s, t.score_m)).collect();
-    let chosen = choose_lead(&scores, current_s, a.margin);
+    lead_hf_ratios(&mut trials);
+    let chosen = choose_lead(&trials, current_s, a.margin, a.max_steer_hf_ratio);
     let out = &a.common.out;
     let json = serde_json::json!({
         "experiment": "lead",
@@ -386,6 +394,7 @@ fn lead(a: LeadArgs) -> Res<()> {
         "laps": spec.laps,
         "configured_epsilon_s": current_s,
         "margin": a.margin,
+        "max_steer_hf_ratio": a.max_steer_hf_ratio,
         "chosen_epsilon_s": chosen.map(|i| trials[i].epsilon_s),
         "trials": trials,
     });
@@ -395,14 +404,16 @@ fn lead(a: LeadArgs) -> Res<()> {
         "# The updater lead\n\n{} with {model}, {per} runs of {} lap(s) per lead (configs {:?}); the configured \
          lead {current_s} s is kept unless another scores more than {:.0} % lower. Score: the mean over the runs of \
          the worst lap's Hausdorff distance; a lead with a run that does not complete its laps{} is not eligible \
-         (-).\n\n",
+         (-), nor is one whose steering HF max is above {} times the smoothest scored lead's (the stability \
+         margin).\n\n",
         a.controller,
         spec.laps,
         a.common.sys.configs,
         a.margin * 100.0,
-        a.max_steer_hf.map_or(String::new(), |b| format!(" or weaves (steering HF above {b} rad/s)"))
+        a.max_steer_hf.map_or(String::new(), |b| format!(" or weaves (steering HF above {b} rad/s)")),
+        a.max_steer_hf_ratio
     );
-    md.push_str(&lead_markdown(&trials, chosen, current_s));
+    md.push_str(&lead_markdown(&trials, chosen, current_s, a.max_steer_hf_ratio));
     let Some(i) = chosen else {
         md.push_str("\n**No lead completed every run**: the model does not hold these paths on this car.\n");
         write(&out.join(format!("{tag}.md")), &md)?;
@@ -414,10 +425,12 @@ fn lead(a: LeadArgs) -> Res<()> {
     write(&out.join(format!("{tag}.md")), &md)?;
     let toml = format!(
         "# The updater lead for {model} on this car: fkd-eval lead chose it ({} with each of {:?} s on {per} runs, \
-         lowest mean worst-lap Hausdorff; {}/{tag}.md). Pass this file with --config after the car's own.\n\
+         lowest mean worst-lap Hausdorff among the leads steering at most {}x as hard as the smoothest; \
+         {}/{tag}.md). Pass this file with --config after the car's own.\n\
          [updater]\nepsilon_s = {e}\n",
         a.controller,
         a.leads,
+        a.max_steer_hf_ratio,
         out.display()
     );
     write(&out.join(format!("{tag}.toml")), &toml)?;
