@@ -164,22 +164,16 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
         serde_json::from_str(&std::fs::read_to_string(again.join("follow.json")).unwrap()).unwrap();
     let trial = trials.iter().find(|t| t["epsilon_s"].as_f64() == Some(chosen)).unwrap();
     assert_eq!(f["runs"][0]["worst_hausdorff_m"], trial["runs"][0]["worst_hausdorff_m"]);
-    // A lead outside [0, 1] s is refused by name.
-    let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
-        .current_dir(repo())
-        .args([&["lead", "--controller", "optim-bicycle", "--leads", "0.05,-0.1"][..], &common].concat())
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(err.contains("--leads: -0.1"), "{err}");
-    let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
-        .current_dir(repo())
-        .args([&["lead", "--controller", "optim-bicycle", "--max-steer-hf-ratio", "0.5"][..], &common].concat())
-        .output()
-        .unwrap();
-    assert!(!bad.status.success());
-    let err = String::from_utf8_lossy(&bad.stderr);
-    assert!(err.contains("--max-steer-hf-ratio 0.5") && err.contains(">= 1"), "{err}");
+    // A lead outside [0, 1] s, or a stability margin below 1, is refused by name.
+    for (bad_args, says) in [(["--leads", "0.05,-0.1"], "--leads: -0.1"), (["--max-steer-hf-ratio", "0.5"], ">= 1")] {
+        let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
+            .current_dir(repo())
+            .args([&["lead", "--controller", "optim-bicycle"][..], &bad_args, &common].concat())
+            .output()
+            .unwrap();
+        assert!(!bad.status.success(), "{bad_args:?}");
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert!(err.contains(bad_args[0]) && err.contains(says), "{err}");
+    }
     let _ = std::fs::remove_dir_all(&out);
 }
