@@ -165,7 +165,11 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
     let trial = trials.iter().find(|t| t["epsilon_s"].as_f64() == Some(chosen)).unwrap();
     assert_eq!(f["runs"][0]["worst_hausdorff_m"], trial["runs"][0]["worst_hausdorff_m"]);
     // A lead outside [0, 1] s, or a stability margin below 1, is refused by name.
-    for (bad_args, says) in [(["--leads", "0.05,-0.1"], "--leads: -0.1"), (["--max-steer-hf-ratio", "0.5"], ">= 1")] {
+    let refusals = [
+        (["--leads", "0.05,-0.1"], "--leads: -0.1"),
+        (["--max-steer-hf-ratio", "0.5"], "--max-steer-hf-ratio 0.5: expected a ratio >= 1"),
+    ];
+    for (bad_args, says) in refusals {
         let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
             .current_dir(repo())
             .args([&["lead", "--controller", "optim-bicycle"][..], &bad_args, &common].concat())
@@ -173,7 +177,7 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
             .unwrap();
         assert!(!bad.status.success(), "{bad_args:?}");
         let err = String::from_utf8_lossy(&bad.stderr);
-        assert!(err.contains(bad_args[0]) && err.contains(says), "{err}");
+        assert!(err.contains(says), "{err}");
     }
     let _ = std::fs::remove_dir_all(&out);
 }
