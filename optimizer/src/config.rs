@@ -1,5 +1,6 @@
 //! The `[optimizer]` configuration: `[optimizer.limits]`, `[optimizer.solver]`, `[optimizer.follow]`,
-//! `[optimizer.connect]` (see `config/default.toml` for every key, commented).
+//! `[optimizer.connect]`, `[optimizer.commit]`, `[optimizer.correction]`, `[optimizer.oracle]` (see
+//! `config/default.toml` for every key, commented).
 
 use fkd_common::config::{ConfigError, ConfigFile};
 use fkd_common::MAX_STEPS;
@@ -175,6 +176,7 @@ pub struct OptimizerConfig {
     pub follow: FollowConfig,
     pub connect: ConnectConfig,
     pub commit: CommitConfig,
+    pub correction: crate::correction::CorrectionConfig,
     pub oracle: OracleConfig,
 }
 
@@ -230,6 +232,21 @@ impl OptimizerConfig {
         let (l, s, f, c) = (&self.limits, &self.solver, &self.follow, &self.connect);
         let m = &self.commit;
         let o = &self.oracle;
+        let k = &self.correction;
+        check("optimizer.correction.time_constant_s", k.time_constant_s, k.time_constant_s > 0.0, POS)?;
+        for (key, v) in [
+            ("optimizer.correction.max_along_gain", k.max_along_gain),
+            ("optimizer.correction.max_course_gain", k.max_course_gain),
+            ("optimizer.correction.max_heading_gain", k.max_heading_gain),
+        ] {
+            check(key, v, (0.0..=0.5).contains(&v), "expected 0 <= gain <= 0.5")?;
+        }
+        for (key, v) in [
+            ("optimizer.correction.ridge_position_m2s", k.ridge_position_m2s),
+            ("optimizer.correction.ridge_heading_rad2s", k.ridge_heading_rad2s),
+        ] {
+            check(key, v, v > 0.0, POS)?;
+        }
         check(
             "optimizer.oracle.physics_hz",
             o.physics_hz,
@@ -405,5 +422,9 @@ mod tests {
         let mut cfg = ConfigFile::builtin();
         let e = cfg.apply_str("[optimizer.solver]\nmax_iter = 3\n", "opt.toml").unwrap_err().to_string();
         assert!(e.contains("max_iter"), "{e}");
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str("[optimizer.correction]\nmax_course_gain = 0.8\n", "opt.toml").unwrap();
+        let e = OptimizerConfig::from_config(&cfg).unwrap_err().to_string();
+        assert!(e.contains("optimizer.correction.max_course_gain") && e.contains("0.8") && e.contains("<= 0.5"), "{e}");
     }
 }

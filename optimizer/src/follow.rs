@@ -47,6 +47,7 @@ use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{FollowConfig, FollowObjectiveKind, LimitsConfig, OptimizerConfig, SolverConfig};
+use crate::correction::{Correction, Gains, Hindcast};
 use crate::nls::{resample_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::reference::path_speed_at;
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
@@ -253,7 +254,9 @@ impl PathFollower {
         cfg: &OptimizerConfig,
     ) -> Result<Self, PlanError> {
         cfg.validate().map_err(|e| PlanError::Config(e.to_string()))?;
-        Self::with_parts(model, path, speed_mps, cfg.follow, cfg.solver, cfg.limits)
+        let mut f = Self::with_parts(model, path, speed_mps, cfg.follow, cfg.solver, cfg.limits)?;
+        f.engine.set_correction(cfg.correction);
+        Ok(f)
     }
 
     pub fn with_parts(
@@ -297,6 +300,11 @@ impl PathFollower {
             last: None,
             name,
         })
+    }
+
+    /// The online correction of the model ([`crate::correction`]): its gains and hindcasts.
+    pub fn correction(&self) -> &Correction {
+        self.engine.correction()
     }
 
     /// Changes the desired speed (paths without a speed column).
@@ -456,8 +464,19 @@ impl Planner for PathFollower {
         self.engine.set_committed(committed);
     }
 
+    fn correction(&self) -> Option<(Gains, u64)> {
+        let c = self.engine.correction();
+        c.enabled().then(|| (c.gains(), c.hindcasts()))
+    }
+
+    fn observe(&mut self, hindcast: &Hindcast) {
+        // A model error here surfaces in the next plan, which calls the same model.
+        let _ = self.engine.observe(hindcast);
+    }
+
     fn reset(&mut self) {
         self.localizer = Localizer::new(self.cfg.localizer_back_m, self.cfg.localizer_ahead_m);
+        self.engine.reset_correction();
         self.engine.set_committed(&[]);
         self.engine.set_past(None);
         self.prev_t_ns = None;

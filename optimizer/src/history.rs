@@ -76,8 +76,13 @@ impl StateHistory {
     /// Writes the [`HISTORY`] states at `t0 − (HISTORY − 1 − k) τ`, `k = 0..HISTORY`, where `t0` is the newest
     /// estimate's time, and returns `t0`.
     pub fn resample(&self, tau_ns: u64, out: &mut [State; HISTORY]) -> Result<u64, HistoryError> {
+        self.resample_into(tau_ns, out)
+    }
+
+    /// As [`StateHistory::resample`], for any number of states: `out[k]` at `t0 − (out.len() − 1 − k) τ`.
+    pub fn resample_into(&self, tau_ns: u64, out: &mut [State]) -> Result<u64, HistoryError> {
         let (t0, _) = self.newest().ok_or(HistoryError::Empty)?;
-        let span = (HISTORY as u64 - 1) * tau_ns;
+        let span = (out.len().max(1) as u64 - 1) * tau_ns;
         let (oldest, _) = self.get(0);
         if t0 - oldest < span {
             return Err(HistoryError::TooShort { have_ms: (t0 - oldest) as f64 * 1e-6, need_ms: span as f64 * 1e-6 });

@@ -10,8 +10,9 @@
 //! - [`oracle::SimOracle`]: the simulator's true dynamics as a [`ForwardModel`] ([`oracle::SimCar`]: the same
 //!   plant behind the executor's mapping, stepped per control period);
 //! - [`nls`]: the engine they share (reparametrization, knots, batched Jacobian, argmin Gauss-Newton);
+//! - [`correction`]: the model's systematic error measured online (hindcasts) and taken out of its predictions;
 //! - [`config::OptimizerConfig`]: `[optimizer.limits]`, `[optimizer.solver]`, `[optimizer.follow]`,
-//!   `[optimizer.connect]`.
+//!   `[optimizer.connect]`, `[optimizer.commit]`, `[optimizer.correction]`, `[optimizer.oracle]`.
 //!
 //! See `optimizer/README.md` for the problems, the choices and the measured figures.
 
@@ -20,6 +21,7 @@ pub mod commit;
 pub mod config;
 pub mod connect;
 pub mod controller;
+pub mod correction;
 pub mod follow;
 pub mod history;
 pub mod nls;
@@ -129,6 +131,16 @@ pub trait Planner {
     ///
     /// Default: ignored (the baselines look at the present state only).
     fn commit(&mut self, _past: Option<&[Control; HISTORY]>, _committed: &[Control]) {}
+
+    /// The last second as it was driven, for the next [`Planner::plan`] call: a planner that corrects its
+    /// model online ([`correction`]) hindcasts it. Default: ignored.
+    fn observe(&mut self, _hindcast: &correction::Hindcast) {}
+
+    /// The online correction's gains and how many hindcasts they rest on, for a planner that corrects its
+    /// model (`[optimizer.correction] enabled`); `None` otherwise.
+    fn correction(&self) -> Option<(correction::Gains, u64)> {
+        None
+    }
 }
 
 /// Checks a history before it reaches a model.

@@ -12,6 +12,7 @@ use fkd_common::{Actuation, ControlPlan, ControlQueue, State, StateEstimate};
 use fkd_optimizer::commit::Commitment;
 use fkd_optimizer::config::OptimizerConfig;
 use fkd_optimizer::controller::{build_planner, load_path, resolve_file, Controller, Task, TaskConfig};
+use fkd_optimizer::correction::Hindcast;
 use fkd_optimizer::history::StateHistory;
 use fkd_optimizer::plan_message::control_plan;
 use fkd_optimizer::runner::{LapWatch, SolveTimes};
@@ -112,6 +113,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     let mut queue_gate = ProducerGate::new(s_to_ns(handover.max_queue_age_s));
     let mut committed = Vec::with_capacity(fkd_common::MAX_STEPS);
     let mut past = [fkd_common::Control::default(); HISTORY];
+    let mut hindcast = Hindcast::new();
     let clock = MonotonicClock;
     let what = match &task {
         Task::Follow { path, speed_mps } => {
@@ -207,6 +209,9 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
             let known = commitment.past(t_origin, &mut past);
             planner.commit(known.then_some(&past), &committed);
+            if hindcast.fill(&history, &commitment, tau_ns) {
+                planner.observe(&hindcast);
+            }
         }
         let r = if resting { Ok(rest_plan(&mut plan, &hist)) } else { planner.plan(&hist, t_origin, &mut plan) };
         let solve_ns = clock.now_ns() - t0;
@@ -250,6 +255,12 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
                 }
             }
         }
+    }
+    if let Some((g, n)) = planner.correction() {
+        eprintln!(
+            "fkd-optimizer: model correction after {n} hindcasts: along {:+.4}, course {:+.4}, heading {:+.4}",
+            g.along, g.course, g.heading
+        );
     }
     let (p50, p99, max) = times.summary_ms();
     eprintln!(

@@ -41,6 +41,7 @@ use fkd_common::{Control, State, MAX_STEPS};
 use nalgebra::{DMatrix, DVector};
 
 use crate::config::{SolverConfig, SolverMethod};
+use crate::correction::{Correction, CorrectionConfig, Hindcast};
 use crate::{ForwardModel, ModelError, PlanError, PlanStatus, HISTORY};
 
 /// Residual value given to every row of a candidate whose rollout is not finite (the line search backs off).
@@ -213,6 +214,8 @@ pub struct Engine {
     evaluations: u32,
     jacobians: u32,
     model_error: Option<ModelError>,
+    /// The model's systematic error, measured by [`Engine::observe`] and taken out of every rollout.
+    correction: Correction,
 }
 
 impl Engine {
@@ -248,7 +251,37 @@ impl Engine {
             evaluations: 0,
             jacobians: 0,
             model_error: None,
+            correction: Correction::new(CorrectionConfig::OFF),
         }
+    }
+
+    /// Corrects the model online with `cfg` from now on (the gains start at 0).
+    pub fn set_correction(&mut self, cfg: CorrectionConfig) {
+        self.correction = Correction::new(cfg);
+    }
+
+    /// The online correction (its gains, its hindcasts).
+    pub fn correction(&self) -> &Correction {
+        &self.correction
+    }
+
+    /// Forgets the correction's hindcasts (a new run): its gains are 0 again.
+    pub fn reset_correction(&mut self) {
+        self.correction.reset();
+    }
+
+    /// A hindcast (see [`crate::correction`]): the raw model predicts the second half of `h` from its first
+    /// half with the controls executed, and the correction's gains take in how far the car was from it.
+    pub fn observe(&mut self, h: &Hindcast) -> Result<(), ModelError> {
+        if !self.correction.enabled() {
+            return Ok(());
+        }
+        let before = [*h.before()];
+        let past = [h.before_past().copied().unwrap_or_else(|| fkd_learn::features::implied_past_controls(h.before()))];
+        self.model.rollout(&before, &past, h.executed(), HISTORY, &mut self.states[..HISTORY])?;
+        let (origin, actual) = (h.before()[HISTORY - 1], h.after()[HISTORY - 1]);
+        self.correction.update(h.t_origin_ns(), &origin, &self.states[..HISTORY], &actual);
+        Ok(())
     }
 
     /// Fixes the first `controls.len()` steps of every rollout to `controls`: what the car executes from the
@@ -326,7 +359,10 @@ impl Engine {
         map.controls(&self.pq[..2 * hz.n], &mut self.controls[k..n]);
         let finite = match self.model.rollout(&self.history, &self.past, &self.controls[..n], n, &mut self.states[..n])
         {
-            Ok(()) => true,
+            Ok(()) => {
+                self.correction.apply(&self.history[0][HISTORY - 1], &mut self.states[..n], n);
+                true
+            }
             Err(ModelError::NonFinite { .. }) => false,
             Err(e) => {
                 let msg = e.to_string();
@@ -399,6 +435,7 @@ impl Engine {
             map.controls(pq, &mut c[k..]);
         }
         self.model.rollout(&self.history, &self.past, &self.controls[..batch * n], n, &mut self.states[..batch * n])?;
+        self.correction.apply(&self.history[0][HISTORY - 1], &mut self.states[..batch * n], n);
         for b in 0..batch {
             obj.residuals(
                 &self.pq[b * 2 * f..(b + 1) * 2 * f],

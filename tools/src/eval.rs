@@ -71,6 +71,12 @@ pub struct RunOutcome {
     pub trace_file: Option<String>,
     /// Weaving: RMS of the commanded steering rate above its 0.5 s moving mean [rad/s] ([`steer_hf_rms`]).
     pub steer_hf_rms_radps: f64,
+    /// The online model correction's gains at the end of the run (`[optimizer.correction]`; absent: off).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub correction: Option<fkd_optimizer::correction::Gains>,
+    /// The hindcasts those gains rest on.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub correction_hindcasts: Option<u64>,
     /// Ground truth `t, x, y, vx` at the trace rate (written to its own CSV, not to the JSON).
     #[serde(skip)]
     pub trace: Vec<[f64; 4]>,
@@ -95,6 +101,7 @@ impl RunOutcome {
         }
         self.trace = decimate(trace, trace_hz);
         self.steer_hf_rms_radps = steer_hf_rms(&trace.actuation);
+        (self.correction, self.correction_hindcasts) = stats.planner.correction.unzip();
     }
 
     /// Writes the trace as CSV to `file` and records its path relative to `out`.

@@ -37,6 +37,7 @@ use fkd_executor::link::{LinkError, VescLink};
 use fkd_executor::Executor;
 use fkd_optimizer::commit::Commitment;
 use fkd_optimizer::config::{CommitConfig, OptimizerConfig};
+use fkd_optimizer::correction::{Gains, Hindcast};
 use fkd_optimizer::history::StateHistory;
 use fkd_optimizer::plan_message::control_plan;
 use fkd_optimizer::{Plan, Planner, HISTORY};
@@ -344,6 +345,8 @@ pub struct PlannerStats {
     pub committed_steps: u64,
     /// Gauss-Newton iterations of the successful solves, summed.
     pub iterations: u64,
+    /// The planner's online model correction after the last solve, and its hindcasts (`None`: off).
+    pub correction: Option<(Gains, u64)>,
 }
 
 /// Counts of a lockstep run.
@@ -396,6 +399,8 @@ pub struct PlannerDriver {
     committed: Vec<Control>,
     /// The controls executed over the history of the next solve.
     past: [Control; fkd_optimizer::HISTORY],
+    /// The last second as driven, for the planner's online correction.
+    hindcast: Hindcast,
     /// The latency charged to the last solve (`latency_s` before the first): the plan's expected arrival.
     last_charged_ns: u64,
 }
@@ -415,6 +420,7 @@ impl PlannerDriver {
             commitment: Commitment::new(tau_ns, s_to_ns(commit.max_actuation_age_s)),
             committed: Vec::with_capacity(fkd_common::MAX_STEPS),
             past: [Control::default(); fkd_optimizer::HISTORY],
+            hindcast: Hindcast::new(),
             last_charged_ns: s_to_ns(cfg.latency_s),
             planner,
             cfg,
@@ -504,6 +510,9 @@ impl PlannerDriver {
         let known = self.commitment.past(t0, &mut self.past);
         self.planner.commit(known.then_some(&self.past), &self.committed);
         let wall = Instant::now();
+        if self.hindcast.fill(&self.history, &self.commitment, self.tau_ns) {
+            self.planner.observe(&self.hindcast);
+        }
         let r = self.planner.plan(&self.buf, t0, &mut self.plan);
         let wall_s = wall.elapsed().as_secs_f64();
         let charged_ns = match self.cfg.latency {
@@ -511,6 +520,7 @@ impl PlannerDriver {
             LatencyMode::Measured => s_to_ns(wall_s).div_ceil(tick_ns).max(1) * tick_ns,
         };
         self.stats.solves += 1;
+        self.stats.correction = self.planner.correction();
         self.stats.wall_solve_total_s += wall_s;
         self.stats.wall_solve_max_s = self.stats.wall_solve_max_s.max(wall_s);
         self.solve_times_s.push(wall_s);

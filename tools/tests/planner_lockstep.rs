@@ -260,3 +260,33 @@ fn with_a_long_latency_the_committed_controls_keep_the_optimizer_from_weaving() 
     assert!(h[0] < 0.08, "with the committed controls: Hausdorff {:.3} m", h[0]);
     assert!(h[1] > 2.0 * h[0], "without them the car weaves: {:.3} m against {:.3} m", h[1], h[0]);
 }
+
+#[test]
+fn the_online_correction_learns_that_the_car_slips_where_the_kinematic_bicycle_does_not() {
+    // The bicycle optimizer on the figure 8 at 1.5 m/s with `[optimizer.correction]` on: each solve hindcasts
+    // the last 0.5 s with the kinematic bicycle and the controls the executor sent. The bicycle has no slip, so
+    // the car's course turns less than it predicts: the course gain comes out negative (measured, seed 1: at its
+    // clamp, -0.03; unclamped it is about -0.08), and the heading gain too (-0.026). Off, nothing is reported.
+    let path = figure8();
+    for enabled in [true, false] {
+        let mut cfg = ConfigFile::builtin();
+        cfg.apply_str(&format!("[optimizer.correction]\nenabled = {enabled}\n"), "test.toml").unwrap();
+        let planner =
+            build_planner(&cfg, &Controller::Optim(fkd_tools::closed_loop::ModelKind::Bicycle), &path, 1.5).unwrap();
+        let run = run_laps(&cfg, planner, &path, 1, 30.0, None).unwrap();
+        let p = run.stats.planner;
+        eprintln!("correction {enabled}: {:?}\n{p:?}", run.metrics.laps);
+        assert_eq!(run.metrics.laps.len(), 1, "{:?}", run.metrics);
+        assert!(run.metrics.laps[0].hausdorff_m < 0.05, "{:?}", run.metrics.laps);
+        if !enabled {
+            assert_eq!(p.correction, None);
+            continue;
+        }
+        let (g, n) = p.correction.expect("the correction is on");
+        // A hindcast per solve once a second of history and its controls are there (the first second is not).
+        assert!(n > p.solves / 2 && n <= p.solves, "{n} hindcasts in {} solves", p.solves);
+        assert!(g.course < -0.01 && g.course >= -0.03, "{g:?}");
+        assert!(g.heading < -0.01 && g.heading >= -0.03, "{g:?}");
+        assert_eq!(g.along, 0.0, "the along gain is off by default: {g:?}");
+    }
+}
