@@ -182,7 +182,8 @@ pub struct LeadTrial {
     /// The highest steering high-frequency RMS over the runs [rad/s].
     pub steer_hf_max_radps: f64,
     /// `steer_hf_max_radps` over the lowest one among the scored leads (the smoothest lead): how much more this
-    /// lead steers at high frequency than it ([`lead_hf_ratios`]; `None` when no lead is scored).
+    /// lead steers at high frequency than it, for the sweep's JSON ([`lead_hf_ratios`] fills it; `None` when no
+    /// lead is scored). [`choose_lead`] and [`lead_markdown`] compute it themselves.
     pub steer_hf_ratio: Option<f64>,
     pub runs: Vec<FollowRun>,
 }
@@ -213,15 +214,23 @@ pub fn lead_score(runs: &[FollowRun], max_steer_hf_radps: f64) -> Option<f64> {
     Some(sum / runs.len() as f64)
 }
 
-/// Sets each trial's `steer_hf_ratio`: its steering HF max over the lowest one among the scored trials.
-pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
+/// Each trial's steering HF max over the lowest one among the scored trials (the smoothest lead's); `None`
+/// for every trial when no trial is scored.
+fn hf_ratio(trials: &[LeadTrial], t: &LeadTrial) -> Option<f64> {
     let smoothest = trials
         .iter()
         .filter(|t| t.score_m.is_some() && t.steer_hf_max_radps.is_finite())
         .map(|t| t.steer_hf_max_radps)
         .fold(f64::INFINITY, f64::min);
-    for t in trials.iter_mut() {
-        t.steer_hf_ratio = smoothest.is_finite().then(|| t.steer_hf_max_radps / smoothest.max(1e-9));
+    smoothest.is_finite().then(|| t.steer_hf_max_radps / smoothest.max(1e-9))
+}
+
+/// Sets each trial's `steer_hf_ratio` (for the sweep's JSON): its steering HF max over the smoothest scored
+/// lead's.
+pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
+    let ratios: Vec<Option<f64>> = trials.iter().map(|t| hf_ratio(trials, t)).collect();
+    for (t, r) in trials.iter_mut().zip(ratios) {
+        t.steer_hf_ratio = r;
     }
 }
 
@@ -232,7 +241,7 @@ pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
 /// best score is lower than its own by more than the fraction `margin` (a change of lead has to buy something).
 /// `None` when no lead is eligible.
 pub fn choose_lead(trials: &[LeadTrial], current_s: f64, margin: f64, max_hf_ratio: f64) -> Option<usize> {
-    let eligible = |t: &LeadTrial| t.score_m.filter(|_| t.steer_hf_ratio.is_some_and(|r| r <= max_hf_ratio));
+    let eligible = |t: &LeadTrial| t.score_m.filter(|_| hf_ratio(trials, t).is_some_and(|r| r <= max_hf_ratio));
     let (best, best_score) = trials
         .iter()
         .enumerate()
@@ -263,7 +272,8 @@ pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64
         if (t.epsilon_s - current_s).abs() < 1e-9 {
             mark.push("configured");
         }
-        if t.score_m.is_some() && t.steer_hf_ratio.is_some_and(|r| r > max_hf_ratio) {
+        let ratio = hf_ratio(trials, t);
+        if t.score_m.is_some() && ratio.is_some_and(|r| r > max_hf_ratio) {
             mark.push("steers harder: not eligible");
         }
         s.push_str(&format!(
@@ -272,7 +282,7 @@ pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64
             t.score_m.map_or("-".into(), |v| format!("{v:.4}")),
             f3(worst),
             if hf.is_finite() { format!("{hf:.2}") } else { String::new() },
-            t.steer_hf_ratio.map_or(String::new(), |r| format!("{r:.2}")),
+            ratio.map_or(String::new(), |r| format!("{r:.2}")),
             t.runs.len(),
             mark.join(", ")
         ));
@@ -868,8 +878,9 @@ mod tests {
         LeadTrial::new(e, vec![r], f64::INFINITY)
     }
 
-    fn choose(mut t: Vec<LeadTrial>, current_s: f64, margin: f64, ratio: f64) -> Option<usize> {
-        lead_hf_ratios(&mut t);
+    /// The choice, from trials whose `steer_hf_ratio` was never filled: it does not depend on it.
+    fn choose(t: Vec<LeadTrial>, current_s: f64, margin: f64, ratio: f64) -> Option<usize> {
+        assert!(t.iter().all(|t| t.steer_hf_ratio.is_none()));
         choose_lead(&t, current_s, margin, ratio)
     }
 
@@ -888,8 +899,7 @@ mod tests {
         assert_eq!(choose(t(), 0.0625, 0.02, 1.2), Some(0));
         assert_eq!(choose(t(), 0.1, 0.5, 1.2), Some(0));
         assert_eq!(choose(vec![trial(0.05, None, 0.4), trial(0.1, None, 0.4)], 0.05, 0.02, 1.2), None);
-        let mut tr = vec![trial(0.05, Some(0.03), 0.4), trial(0.1, None, 0.9)];
-        lead_hf_ratios(&mut tr);
+        let tr = vec![trial(0.05, Some(0.03), 0.4), trial(0.1, None, 0.9)];
         let md = lead_markdown(&tr, Some(0), 0.1, 1.2);
         assert!(md.contains("| 0.05 | 0.0300 | 0.030 | 0.40 | 1.00 |") && md.contains("1 of 1 | **chosen** |"), "{md}");
         assert!(md.contains("| 0.1 | - |") && md.contains("0 of 1 | configured |"), "{md}");
