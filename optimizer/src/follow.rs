@@ -580,7 +580,14 @@ mod tests {
                 cfg: &cfg,
             };
             let a = s_at / 3.0;
-            let st = State { x: radius * a.cos(), y: radius * a.sin(), theta: a + 1.5708, vx, vy: 0.0, omega: 0.0 };
+            let st = State {
+                x: radius * a.cos(),
+                y: radius * a.sin(),
+                theta: a + std::f64::consts::FRAC_PI_2,
+                vx,
+                vy: 0.0,
+                omega: 0.0,
+            };
             let mut out = [0.0; ROWS];
             obj.residuals(&[0.0, 0.0], &[Control { v, omega: v / 3.0 }], &[st], &mut out);
             out
