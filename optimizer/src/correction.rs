@@ -77,6 +77,12 @@ impl CorrectionConfig {
 /// The longest time one hindcast stands for [s] (a pause in the solves does not make one window count more).
 const MAX_WEIGHT_S: f64 = 0.1;
 
+/// A hindcast whose end is farther than this from where the car got [m], or whose heading is farther off than
+/// [`MAX_ERROR_RAD`], is not a model's ratio error but something else (the car was moved or hit, the estimate
+/// jumped, a slide): it is left out of the fits. The model's largest measured at 2.5 m/s is 0.07 m.
+const MAX_ERROR_M: f64 = 0.25;
+const MAX_ERROR_RAD: f64 = 0.25;
+
 /// One exponentially forgotten ridge fit of `residual = gain · regressor`.
 #[derive(Debug, Clone, Copy, Default)]
 struct Fit {
@@ -143,6 +149,7 @@ pub struct Correction {
     heading: Fit,
     gains: Gains,
     hindcasts: u64,
+    rejected: u64,
 }
 
 /// `(x, y)` relative to `o`, in `o`'s frame: (along its heading, to its left).
@@ -162,6 +169,7 @@ impl Correction {
             heading: Fit::default(),
             gains: Gains::default(),
             hindcasts: 0,
+            rejected: 0,
         }
     }
 
@@ -184,6 +192,11 @@ impl Correction {
         self.hindcasts
     }
 
+    /// Hindcasts left out since the last reset: too far off to be the model's ratio error (`MAX_ERROR_M`).
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
     /// Forgets every hindcast (a new run, or the car was moved): the gains are 0 again.
     pub fn reset(&mut self) {
         *self = Self::new(self.cfg);
@@ -202,10 +215,15 @@ impl Correction {
             None => MAX_WEIGHT_S,
         };
         self.last_t_ns = Some(t_ns);
-        self.hindcasts += 1;
-        let keep = (-w / self.cfg.time_constant_s).exp();
         let (ap, lp) = in_frame(origin, end.x, end.y);
         let (aa, la) = in_frame(origin, actual.x, actual.y);
+        let heading_error = wrap_angle(actual.theta - end.theta);
+        if (aa - ap).hypot(la - lp) > MAX_ERROR_M || heading_error.abs() > MAX_ERROR_RAD {
+            self.rejected += 1;
+            return;
+        }
+        self.hindcasts += 1;
+        let keep = (-w / self.cfg.time_constant_s).exp();
         // How far the corrections of `apply` move the end along and across the origin's heading per unit gain
         // (their derivatives at 0): the along gain scales every step's displacement, the course gain turns
         // each by its heading change from the origin.
@@ -425,13 +443,19 @@ mod tests {
         }
         assert_eq!(c.gains().heading, 0.0, "no turn predicted: no heading gain");
         assert_eq!(c.gains().course, 0.0, "no turn predicted: no course gain");
-        // A car that turns twice as much as predicted: the gains stop at their clamps.
+        // A car that turns a third more than predicted: the gains stop at their clamps.
         for k in 200..400u64 {
             let p = arc(&o, 0.3, 0.075, 10);
-            let a = arc(&o, 0.6, 0.075, 10)[9];
+            let a = arc(&o, 0.4, 0.075, 10)[9];
             c.update(k * 20_000_000, &o, &p, &a);
         }
         assert_eq!((c.gains().course, c.gains().heading), (0.2, 0.2));
+        // The car moved by hand (0.5 m off the prediction): left out, the gains stay.
+        let before = (c.gains(), c.hindcasts());
+        let mut moved = arc(&o, 0.3, 0.075, 10)[9];
+        moved.x += 0.5;
+        c.update(400 * 20_000_000, &o, &arc(&o, 0.3, 0.075, 10), &moved);
+        assert_eq!((c.gains(), c.hindcasts(), c.rejected()), (before.0, before.1, 1));
         // Off: nothing is learnt, nothing is corrected.
         let off = CorrectionConfig { max_along_gain: 0.0, max_course_gain: 0.0, max_heading_gain: 0.0, ..on() };
         let mut off = Correction::new(off);
