@@ -22,7 +22,8 @@
 //! - `heading`: its heading turned `1 + heading` times the predicted change.
 //!
 //! Windows that hardly turn carry no weight in `course` and `heading` (their regressors are the turn itself),
-//! and the ridge terms hold each gain at 0 until the hindcasts say otherwise.
+//! and the ridge terms hold each gain at 0 until the hindcasts say otherwise. A hindcast more than 0.25 m or
+//! 0.25 rad off is left out (the car was moved or hit, the estimate jumped, a slide): no ratio explains it.
 //!
 //! **The correction.** Every rollout of a solve is corrected before the objective sees it: each step's
 //! displacement is turned by `course` times its heading change from the origin and scaled by `1 + along`, each
