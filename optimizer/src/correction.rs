@@ -174,10 +174,6 @@ impl Correction {
         }
     }
 
-    pub fn config(&self) -> &CorrectionConfig {
-        &self.cfg
-    }
-
     pub fn enabled(&self) -> bool {
         let c = &self.cfg;
         c.enabled && (c.max_along_gain > 0.0 || c.max_course_gain > 0.0 || c.max_heading_gain > 0.0)
@@ -310,26 +306,6 @@ impl Hindcast {
             executed: [Control::default(); HISTORY],
             t_origin_ns: 0,
         }
-    }
-
-    /// From its parts (tests, replays).
-    pub fn from_parts(
-        t_origin_ns: u64,
-        before: &[State; HISTORY],
-        before_past: Option<&[Control; HISTORY]>,
-        executed: &[Control; HISTORY],
-        after: &[State; HISTORY],
-    ) -> Self {
-        let mut h = Self::new();
-        h.states[..HISTORY].copy_from_slice(before);
-        h.states[HISTORY..].copy_from_slice(after);
-        if let Some(p) = before_past {
-            h.before_past = *p;
-        }
-        h.before_known = before_past.is_some();
-        h.executed = *executed;
-        h.t_origin_ns = t_origin_ns;
-        h
     }
 
     /// Fills it from the state history and the executor's actuations; `false` (nothing to hindcast) when the

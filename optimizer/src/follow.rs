@@ -47,7 +47,7 @@ use fkd_common::geometry::{Localizer, Located, Path};
 use fkd_common::{Control, State, MAX_STEPS};
 
 use crate::config::{FollowConfig, FollowObjectiveKind, LimitsConfig, OptimizerConfig, SolverConfig};
-use crate::correction::{Correction, Gains, Hindcast};
+use crate::correction::{Gains, Hindcast};
 use crate::nls::{resample_params, Engine, Horizon, Mapping, Objective, Solved};
 use crate::reference::path_speed_at;
 use crate::{check_history, ForwardModel, Plan, PlanError, Planner, HISTORY};
@@ -300,11 +300,6 @@ impl PathFollower {
             last: None,
             name,
         })
-    }
-
-    /// The online correction of the model ([`crate::correction`]): its gains and hindcasts.
-    pub fn correction(&self) -> &Correction {
-        self.engine.correction()
     }
 
     /// Changes the desired speed (paths without a speed column).
