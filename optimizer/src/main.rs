@@ -209,7 +209,8 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
             }
             let known = commitment.past(t_origin, &mut past);
             planner.commit(known.then_some(&past), &committed);
-            if hindcast.fill(&history, &commitment, tau_ns) {
+            // Only a planner that corrects its model hindcasts (the default is off: no work then).
+            if planner.correction().is_some() && hindcast.fill(&history, &commitment, tau_ns) {
                 planner.observe(&hindcast);
             }
         }

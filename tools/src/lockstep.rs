@@ -510,7 +510,8 @@ impl PlannerDriver {
         let known = self.commitment.past(t0, &mut self.past);
         self.planner.commit(known.then_some(&self.past), &self.committed);
         let wall = Instant::now();
-        if self.hindcast.fill(&self.history, &self.commitment, self.tau_ns) {
+        // Only a planner that corrects its model hindcasts (the default is off: no work then).
+        if self.planner.correction().is_some() && self.hindcast.fill(&self.history, &self.commitment, self.tau_ns) {
             self.planner.observe(&self.hindcast);
         }
         let r = self.planner.plan(&self.buf, t0, &mut self.plan);
