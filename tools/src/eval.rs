@@ -214,23 +214,22 @@ pub fn lead_score(runs: &[FollowRun], max_steer_hf_radps: f64) -> Option<f64> {
     Some(sum / runs.len() as f64)
 }
 
-/// Each trial's steering HF max over the lowest one among the scored trials (the smoothest lead's); `None`
-/// for every trial when no trial is scored.
-fn hf_ratio(trials: &[LeadTrial], t: &LeadTrial) -> Option<f64> {
-    let smoothest = trials
+/// The lowest steering HF max among the scored trials (the smoothest lead's); `None` when no trial is scored.
+fn smoothest_hf(trials: &[LeadTrial]) -> Option<f64> {
+    let s = trials
         .iter()
         .filter(|t| t.score_m.is_some() && t.steer_hf_max_radps.is_finite())
         .map(|t| t.steer_hf_max_radps)
         .fold(f64::INFINITY, f64::min);
-    smoothest.is_finite().then(|| t.steer_hf_max_radps / smoothest.max(1e-9))
+    s.is_finite().then_some(s.max(1e-9))
 }
 
 /// Sets each trial's `steer_hf_ratio` (for the sweep's JSON): its steering HF max over the smoothest scored
 /// lead's.
 pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
-    let ratios: Vec<Option<f64>> = trials.iter().map(|t| hf_ratio(trials, t)).collect();
-    for (t, r) in trials.iter_mut().zip(ratios) {
-        t.steer_hf_ratio = r;
+    let smoothest = smoothest_hf(trials);
+    for t in trials.iter_mut() {
+        t.steer_hf_ratio = smoothest.map(|s| t.steer_hf_max_radps / s);
     }
 }
 
@@ -241,7 +240,9 @@ pub fn lead_hf_ratios(trials: &mut [LeadTrial]) {
 /// best score is lower than its own by more than the fraction `margin` (a change of lead has to buy something).
 /// `None` when no lead is eligible.
 pub fn choose_lead(trials: &[LeadTrial], current_s: f64, margin: f64, max_hf_ratio: f64) -> Option<usize> {
-    let eligible = |t: &LeadTrial| t.score_m.filter(|_| hf_ratio(trials, t).is_some_and(|r| r <= max_hf_ratio));
+    let smoothest = smoothest_hf(trials);
+    let eligible =
+        |t: &LeadTrial| t.score_m.filter(|_| smoothest.is_some_and(|s| t.steer_hf_max_radps / s <= max_hf_ratio));
     let (best, best_score) = trials
         .iter()
         .enumerate()
@@ -260,6 +261,7 @@ pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64
         "| lead ε [s] | mean worst-lap Hausdorff [m] | worst run [m] | steering HF max [rad/s] | × the smoothest lead's \
          | runs completed | |\n|---|---|---|---|---|---|---|\n",
     );
+    let smoothest = smoothest_hf(trials);
     for (i, t) in trials.iter().enumerate() {
         let worst =
             t.runs.iter().filter_map(|r| r.worst_hausdorff_m.filter(|_| r.status == "ok")).fold(f64::NAN, f64::max);
@@ -272,7 +274,7 @@ pub fn lead_markdown(trials: &[LeadTrial], chosen: Option<usize>, current_s: f64
         if (t.epsilon_s - current_s).abs() < 1e-9 {
             mark.push("configured");
         }
-        let ratio = hf_ratio(trials, t);
+        let ratio = smoothest.map(|s| t.steer_hf_max_radps / s);
         if t.score_m.is_some() && ratio.is_some_and(|r| r > max_hf_ratio) {
             mark.push("steers harder: not eligible");
         }
