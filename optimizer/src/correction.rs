@@ -155,8 +155,12 @@ pub struct Correction {
 
 /// `(x, y)` relative to `o`, in `o`'s frame: (along its heading, to its left).
 fn in_frame(o: &State, x: f64, y: f64) -> (f64, f64) {
-    let (s, c) = o.theta.sin_cos();
-    let (dx, dy) = (x - o.x, y - o.y);
+    rotated_into(o.theta, x - o.x, y - o.y)
+}
+
+/// The vector `(dx, dy)` in a frame facing `theta`: (along it, to its left).
+fn rotated_into(theta: f64, dx: f64, dy: f64) -> (f64, f64) {
+    let (s, c) = theta.sin_cos();
     (c * dx + s * dy, -s * dx + c * dy)
 }
 
@@ -228,7 +232,7 @@ impl Correction {
         let mut prev = *origin;
         for s in predicted {
             let turn = 0.5 * ((s.theta - origin.theta) + (prev.theta - origin.theta));
-            let (a, l) = in_frame(&State { x: 0.0, y: 0.0, ..*origin }, s.x - prev.x, s.y - prev.y);
+            let (a, l) = rotated_into(origin.theta, s.x - prev.x, s.y - prev.y);
             (turn_along, turn_lateral) = (turn_along - turn * l, turn_lateral + turn * a);
             prev = *s;
         }
