@@ -132,7 +132,32 @@ def desc(r):
     return r["status"]
 
 
-def claims(follow, beyond, connect):
+def seed_times(seeded, c):
+    """Controller c's time to goal [s] per sensor-noise seed of the connectivity runs (None: not reached)."""
+    return [next((r["time_to_goal_s"] for r in runs if r["controller"] == c), None) for _, runs in seeded]
+
+
+def mean_sd(xs):
+    m = sum(xs) / len(xs)
+    return m, (sum((x - m) ** 2 for x in xs) / (len(xs) - 1)) ** 0.5 if len(xs) > 1 else 0.0
+
+
+def seeds_table(seeded):
+    """Markdown: time to goal per controller and seed, with the mean and sd over the seeds it reached the goal."""
+    cs = ordered(dict.fromkeys(r["controller"] for _, runs in seeded for r in runs))
+    L = ["| controller | " + " | ".join(f"seed {s}" for s, _ in seeded) + " | mean ± sd [s] |",
+         "|---|" + "---:|" * (len(seeded) + 1)]
+    for c in cs:
+        ts = seed_times(seeded, c)
+        ran = [any(r["controller"] == c for r in runs) for _, runs in seeded]
+        ok = [t for t in ts if t is not None]
+        ms = (lambda m_s: f"{m_s[0]:.2f} ± {m_s[1]:.2f}")(mean_sd(ok)) if ok else "-"
+        L.append(f"| {c} | " + " | ".join("-" if not r else "not reached" if t is None else f"{t:.2f}" for t, r in zip(ts, ran))
+                 + f" | {ms}" + ("" if len(ok) == sum(ran) else f" ({len(ok)} of {sum(ran)} reached)") + " |")
+    return "\n".join(L) + "\n"
+
+
+def claims(follow, beyond, connect, seeded=()):
     L = []
     runs = follow["runs"] if follow else []
     paths = list(dict.fromkeys(r["path"] for r in runs))
@@ -200,7 +225,22 @@ def claims(follow, beyond, connect):
         a, b = cr.get("optim-fkd"), cr.get("ikd")
         if a and b:
             ta, tb = a["time_to_goal_s"], b["time_to_goal_s"]
-            if ta is not None and tb is not None:
+            fa, fb = seed_times(seeded, "optim-fkd"), seed_times(seeded, "ikd")
+            if len(seeded) > 1 and None not in fa + fb:
+                # Judged over the sensor-noise seeds: faster at every seed, or on the mean only.
+                k = sum(x < y for x, y in zip(fa, fb))
+                (ma, sa), (mb, sb) = mean_sd(fa), mean_sd(fb)
+                v = ("**holds**" if k == len(fa) else f"**holds on the mean, not at every seed**" if ma < mb
+                     else "**does not hold**")
+                L.append(
+                    f"- **Optimal connectivity: Optim-FKD reaches the goal faster than IKD on the racing line**: {v} — "
+                    f"over sensor-noise seeds {seeded[0][0]}-{seeded[-1][0]} {ma:.2f} ± {sa:.2f} s vs {mb:.2f} ± {sb:.2f} s, "
+                    f"faster at {k} of {len(fa)} (per seed: "
+                    + ", ".join(f"{x:.2f} vs {y:.2f}" for x, y in zip(fa, fb))
+                    + f"); at seed {seeded[0][0]}, the run below: peak {a['peak_speed_mps']:.2f} vs {b['peak_speed_mps']:.2f} m/s, "
+                    f"final position error {a['final_position_error_m']:.3f} vs {b['final_position_error_m']:.3f} m."
+                )
+            elif ta is not None and tb is not None:
                 v = "**holds**" if ta < tb else "**does not hold**"
                 L.append(
                     f"- **Optimal connectivity: Optim-FKD reaches the goal faster than IKD on the racing line**: {v} — "
@@ -427,6 +467,12 @@ def main(argv):
         if e:
             cmeta = cmeta or e
             connect += e["runs"]
+    # The learned controllers' connectivity runs at [sim] seed 1 (the run above) and 2..5 (scripts/experiments).
+    seeded = [(1, [r for r in connect if r["controller"] != "optim-oracle"])] if connect else []
+    for s_ in range(2, 6):
+        e = load(d, f"connect_seed{s_}")
+        if e:
+            seeded.append((s_, e["runs"]))
     run = load(d, "run") or {}
     rel = os.path.relpath(plots, os.path.dirname(os.path.abspath(report)) or ".")
     global MODEL_FILE
@@ -477,7 +523,7 @@ def main(argv):
             "**FAILED** (stopped there, never averaged). Tables give means over the laps."
         )
     L.append("\n## The paper's claims against these numbers\n")
-    L.append(claims(follow, beyond, connect))
+    L.append(claims(follow, beyond, connect, seeded))
     global run_jobs
     run_jobs = run.get("jobs", "?")
     w = why(d, follow, beyond, connect)
@@ -515,6 +561,12 @@ def main(argv):
         L.append(read(os.path.join(d, "connect_summary.md")))
         if os.path.exists(os.path.join(d, "connect_oracle_summary.md")):
             L.append("\nThe oracle (0.1 s replan period):\n" + read(os.path.join(d, "connect_oracle_summary.md")))
+        if len(seeded) > 1:
+            L.append(
+                "\nTime to goal [s] at five sensor-noise seeds (`fkd-eval connect --seed N`; seed 1 is the run above): "
+                "the noise alone moves one controller's time by tenths of a second, so the claim is judged over all five.\n"
+            )
+            L.append(seeds_table(seeded))
         L.append(f"\n![Fig. 6]({rel}/fig6_connect.png)\n")
     L.append(
         "\n## Reproduce\n\n```sh\nscripts/experiments            # this report (docs/RESULTS.md, docs/results/*.png)\n"
