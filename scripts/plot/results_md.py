@@ -59,12 +59,17 @@ def model_summary(fn):
             )
         td = json.loads(md.get("training_data", "{}"))
         tc = json.loads(md.get("training_config", "{}"))
+        # A fine-tuned model (fkd-train --init) ran --init-epochs from its own learning rate, not --epochs.
+        how = (
+            f"fine-tuned from `{tc['init']}` for {tc.get('init_epochs')} epochs from learning rate {tc.get('init_lr'):g}"
+            if tc.get("init") else f"trained for {tc.get('epochs')} epochs"
+        )
         out.append(
-            f"trained on {td.get('hours_read', float('nan')) * 60:.1f} min of simulated driving "
+            f"{how} on {td.get('hours_read', float('nan')) * 60:.1f} min of simulated driving "
             f"({td.get('train_windows')} training / {td.get('val_windows')} validation windows, "
-            f"{td.get('train_trajectories')} / {td.get('val_trajectories')} trajectories) for "
-            f"{float(md.get('training_seconds', 'nan')):.0f} s ({tc.get('epochs')} epochs, "
-            f"{tc.get('layers')} x {tc.get('hidden')} MLP, batch {tc.get('batch')})"
+            f"{td.get('train_trajectories')} / {td.get('val_trajectories')} trajectories), "
+            f"{float(md.get('training_seconds', 'nan')):.0f} s ({tc.get('layers')} x {tc.get('hidden')} MLP, "
+            f"batch {tc.get('batch')})"
         )
         out.append(f"final train / validation loss {float(md['final_train_loss']):.4f} / {float(md['final_val_loss']):.4f}")
         val = json.loads(md.get("validation", "[]"))
