@@ -235,7 +235,7 @@ def claims(follow, beyond, connect, seeded=()):
                 # Judged over the sensor-noise seeds: faster at every seed, or on the mean only.
                 k = sum(x < y for x, y in zip(fa, fb))
                 (ma, sa), (mb, sb) = mean_sd(fa), mean_sd(fb)
-                v = ("**holds**" if k == len(fa) else f"**holds on the mean, not at every seed**" if ma < mb
+                v = ("**holds**" if k == len(fa) else "**holds on the mean, not at every seed**" if ma < mb
                      else "**does not hold**")
                 L.append(
                     f"- **Optimal connectivity: Optim-FKD reaches the goal faster than IKD on the racing line**: {v} — "
