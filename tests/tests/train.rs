@@ -176,6 +176,31 @@ fn a_tiny_model_trains_on_a_fast_collection_reproducibly() {
         assert_eq!(after[k].in_mean, before[k].in_mean, "member {k} keeps its normalization");
         assert_ne!(after[k].layers[0].weight, before[k].layers[0].weight, "member {k} was fine-tuned");
     }
+    // The members are fine-tuned side by side, each as it would be alone: member 1 is, to the bit, its own
+    // model fine-tuned alone with its batch order (the training seed + 1).
+    let g = temp_path("train_g");
+    let og = train(
+        &[&rec],
+        &g,
+        &[
+            "--init",
+            e.join("fkd.onnx").to_str().unwrap(),
+            "--init-seed",
+            "1",
+            "--init-epochs",
+            "2",
+            "--segment-s",
+            "15",
+            "--fkd-only",
+            "--quiet",
+        ],
+    );
+    assert!(og.status.success(), "{}", stderr(&og));
+    let alone = members(&g.join("fkd.onnx"));
+    assert_eq!(alone.len(), 1);
+    for (l, (a1, b1)) in alone[0].layers.iter().zip(&after[1].layers).enumerate() {
+        assert!(a1.weight == b1.weight && a1.bias == b1.bias, "member 1's layer {l} differs from it fine-tuned alone");
+    }
     let sf: serde_json::Value = serde_json::from_str(&read(&f, "summary.json")).unwrap();
     assert_eq!(sf["ensemble_members"].as_u64(), Some(2));
     let fb = f.join("blend.onnx");

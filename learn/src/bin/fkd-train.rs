@@ -48,7 +48,7 @@ struct Args {
     /// initialization, and train it on the --data: fine-tuning, e.g. the shipped model on your own car's
     /// recordings (docs/training.md). Its size, layout, prior and normalization are kept; --layout, --prior,
     /// --hidden and --layers, if given, must agree with it. An ensemble (fkd-export --ensemble) is fine-tuned
-    /// member by member (each costs the fine-tuning again) and written as an ensemble.
+    /// member by member, the members side by side, and written as an ensemble.
     #[arg(long, value_name = "MODEL.onnx")]
     init: Option<PathBuf>,
     /// With --init: the FKD's fine-tuning epochs (the IKD, trained afresh, keeps --epochs).
@@ -135,7 +135,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     };
     // With --init, the size, layout and prior are the initial model's; given ones must agree
     // (train_from names a difference).
-    // An ensemble (fkd-export --ensemble) is fine-tuned member by member.
+    // An ensemble (fkd-export --ensemble) is fine-tuned member by member (below).
     let init_members = match &a.init {
         Some(p) => read_members_onnx(p)?.0,
         None => Vec::new(),
@@ -196,19 +196,38 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         100.0 * c.lateral_share[2]
     );
     std::fs::create_dir_all(&a.out).map_err(|e| format!("{}: {e}", a.out.display()))?;
-    let t = train_from(&ds, &tcfg, init.as_ref())?;
     // The ensemble's other members, each fine-tuned from itself on the same data and split (FKD only; member k's
-    // batch order from the training seed + k).
-    let mut fkds = vec![t.fkd.clone()];
-    let mut member_summaries = Vec::new();
-    for (k, w) in init_members.iter().enumerate().skip(1) {
+    // batch order from the training seed + k), each on a thread of its own beside member 0. Each splits its
+    // batches over the same threads as it would alone, so the weights are the same to the bit as one member
+    // after the other; on 2 cores two members take less time than one after the other (a step's serial parts
+    // leave a core idle). Only member 0 shows progress.
+    if init_members.len() > 1 {
         eprintln!(
-            "fkd-train: fine-tuning member {k} of the {} in {}",
+            "fkd-train: fine-tuning the {} members of {} side by side",
             init_members.len(),
             a.init.as_ref().unwrap().display()
         );
-        let cfg = TrainConfig { ikd: false, seed: tcfg.seed.wrapping_add(k as u64), ..tcfg.clone() };
-        let tk = train_from(&ds, &cfg, Some(w))?;
+    }
+    let (t, others) = std::thread::scope(|sc| {
+        let handles: Vec<_> = init_members
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(k, w)| {
+                let cfg =
+                    TrainConfig { ikd: false, seed: tcfg.seed.wrapping_add(k as u64), progress: false, ..tcfg.clone() };
+                let ds = &ds;
+                sc.spawn(move || train_from(ds, &cfg, Some(w)))
+            })
+            .collect();
+        let t = train_from(&ds, &tcfg, init.as_ref());
+        (t, handles.into_iter().map(|h| h.join()).collect::<Vec<_>>())
+    });
+    let t = t?;
+    let mut fkds = vec![t.fkd.clone()];
+    let mut member_summaries = Vec::new();
+    for (k, tk) in others.into_iter().enumerate() {
+        let tk = tk.map_err(|_| format!("the fine-tuning of member {} panicked", k + 1))??;
         fkds.push(tk.fkd);
         member_summaries.push(serde_json::to_value(&tk.summary)?);
     }
