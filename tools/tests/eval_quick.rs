@@ -120,8 +120,10 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
     let out = out_dir("lead");
     let o = out.to_str().unwrap();
     let common = ["--paths", "paths/rounded_rectangle.csv", "--speeds", "2.0", "--out", o];
+    // With the deployment check on the chosen lead's runs (a bound every completed run meets).
+    let fit = ["--fit-hausdorff", "1.0", "--fit-paths", "paths/rounded_rectangle.csv"];
     let stdout =
-        eval(&[&["lead", "--controller", "optim-bicycle", "--leads", "0.025,0.075,0.1"][..], &common].concat());
+        eval(&[&["lead", "--controller", "optim-bicycle", "--leads", "0.025,0.075,0.1"][..], &fit, &common].concat());
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("lead.json")).unwrap()).unwrap();
     let trials = json["trials"].as_array().unwrap();
@@ -164,15 +166,37 @@ fn the_lead_sweep_writes_the_lead_it_chose_as_an_override_file_that_reproduces_i
         serde_json::from_str(&std::fs::read_to_string(again.join("follow.json")).unwrap()).unwrap();
     let trial = trials.iter().find(|t| t["epsilon_s"].as_f64() == Some(chosen)).unwrap();
     assert_eq!(f["runs"][0]["worst_hausdorff_m"], trial["runs"][0]["worst_hausdorff_m"]);
-    // A lead outside [0, 1] s, or a stability margin below 1, is refused by name.
-    let refusals = [
-        (["--leads", "0.05,-0.1"], "--leads: -0.1"),
-        (["--max-steer-hf-ratio", "0.5"], "--max-steer-hf-ratio 0.5: expected a ratio >= 1"),
+    // The check judged the chosen lead's run itself (not driven again), written as follow writes it.
+    let c: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fitness.json")).unwrap()).unwrap();
+    assert_eq!(c["runs"].as_array().unwrap().len(), 1);
+    assert_eq!(c["runs"][0]["worst_hausdorff_m"], f["runs"][0]["worst_hausdorff_m"]);
+    assert!(out.join("fitness_laps.csv").exists() && out.join("traces/fitness").is_dir());
+    let verdict = std::fs::read_to_string(out.join("fitness_fitness.md")).unwrap();
+    assert!(verdict.contains("**FIT TO DRIVE**") && verdict.contains(&format!("chosen lead {chosen} s")), "{verdict}");
+    assert!(String::from_utf8_lossy(&stdout.stdout).contains("FIT TO DRIVE: 1 runs"));
+    // A bound that run misses: not fit (status 3, the reason named), the lead still written.
+    let strict = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
+        .current_dir(repo())
+        .args([&["lead", "--controller", "optim-bicycle", "--leads", &chosen.to_string()][..], &common].concat())
+        .args(["--fit-hausdorff", "0.0001"])
+        .output()
+        .unwrap();
+    assert_eq!(strict.status.code(), Some(3), "{}", String::from_utf8_lossy(&strict.stderr));
+    let said = String::from_utf8_lossy(&strict.stdout);
+    assert!(said.contains("NOT FIT TO DRIVE") && said.contains("(tracking)"), "{said}");
+    assert!(out.join("lead.toml").exists());
+    // A lead outside [0, 1] s, a stability margin below 1, or a check path the sweep does not drive, is refused
+    // by name.
+    let refusals: [(&[&str], &str); 3] = [
+        (&["--leads", "0.05,-0.1"], "--leads: -0.1"),
+        (&["--max-steer-hf-ratio", "0.5"], "--max-steer-hf-ratio 0.5: expected a ratio >= 1"),
+        (&["--fit-hausdorff", "0.1", "--fit-paths", "paths/figure8.csv"], "--fit-paths paths/figure8.csv: not one of"),
     ];
     for (bad_args, says) in refusals {
         let bad = Command::new(env!("CARGO_BIN_EXE_fkd-eval"))
             .current_dir(repo())
-            .args([&["lead", "--controller", "optim-bicycle"][..], &bad_args, &common].concat())
+            .args([&["lead", "--controller", "optim-bicycle"][..], bad_args, &common].concat())
             .output()
             .unwrap();
         assert!(!bad.status.success(), "{bad_args:?}");

@@ -41,8 +41,9 @@ enum Cmd {
     /// The updater lead ([updater] epsilon_s) for a model on a car: one controller drives the paths at the
     /// speeds once per lead; the lead with the lowest mean worst-lap Hausdorff distance (every run completed,
     /// none weaving beyond --max-steer-hf, steering HF at most --max-steer-hf-ratio times the smoothest lead's)
-    /// is written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. Exit status 3
-    /// when no lead completes every run.
+    /// is written to OUT/TAG.toml, an override file to drive with; OUT/TAG.json, OUT/TAG.md. With
+    /// --fit-hausdorff, also the deployment check on the chosen lead's runs (follow's files under --fit-tag).
+    /// Exit status 3 when no lead completes every run, or the check says not fit.
     Lead(LeadArgs),
 }
 
@@ -94,6 +95,15 @@ struct FollowArgs {
     /// (on-policy training data for fkd-train: the states the controller's own plans lead to).
     #[arg(long, value_name = "DIR")]
     record: Option<PathBuf>,
+    #[command(flatten)]
+    fit: FitArgs,
+    #[command(flatten)]
+    common: Common,
+}
+
+/// The deployment check's bounds (follow, and lead on the chosen lead's runs).
+#[derive(Args, Debug)]
+struct FitArgs {
     /// Deployment check: after the runs, say whether the controller is fit to drive: every run completes its
     /// laps, every lap within this Hausdorff distance [m] and ...
     #[arg(long, value_name = "M")]
@@ -102,8 +112,6 @@ struct FollowArgs {
     /// exit status 3 when not fit.
     #[arg(long, value_name = "RAD_PER_S", default_value_t = 1.0, requires = "fit_hausdorff")]
     fit_steer_hf: f64,
-    #[command(flatten)]
-    common: Common,
 }
 
 fn parse_laps_for(s: &str) -> Result<(String, usize), String> {
@@ -143,6 +151,16 @@ struct LeadArgs {
     /// margin: a lead that tracks these paths better only by steering harder weaves on sharper ones).
     #[arg(long, value_name = "RATIO", default_value_t = 1.2)]
     max_steer_hf_ratio: f64,
+    #[command(flatten)]
+    fit: FitArgs,
+    /// With --fit-hausdorff: the deployment check judges the chosen lead's runs on these of the --paths
+    /// (comma-separated; default all of them), written as `follow` writes them under --fit-tag: the same runs a
+    /// `follow --config OUT/TAG.toml` would drive again (the lockstep is deterministic).
+    #[arg(long, value_delimiter = ',', requires = "fit_hausdorff")]
+    fit_paths: Vec<PathBuf>,
+    /// The prefix of the deployment check's files (OUT/FIT_TAG.json, OUT/FIT_TAG_fitness.md, ...).
+    #[arg(long, default_value = "fitness", requires = "fit_hausdorff")]
+    fit_tag: String,
     #[command(flatten)]
     common: Common,
 }
@@ -279,16 +297,29 @@ fn follow(a: FollowArgs) -> Res<()> {
         eprintln!("fkd-eval {}", progress_line(n, total, r));
     })?;
     let wall_s = wall.elapsed().as_secs_f64();
-    let out = &a.common.out;
-    let tdir = out.join("traces").join(&tag);
+    write_follow(&a.common, &tag, &spec, &mut runs, wall_s)?;
+    if let Some(h) = a.fit.fit_hausdorff {
+        let b = FitnessBounds { max_hausdorff_m: h, max_steer_hf_radps: a.fit.fit_steer_hf };
+        if !deployment_check(&a.common, &tag, &runs, b, "")? {
+            std::process::exit(3);
+        }
+    }
+    Ok(())
+}
+
+/// `follow`'s files of `runs` (driven as `spec` says): OUT/traces/TAG/, OUT/TAG.json, OUT/TAG_laps.csv,
+/// OUT/TAG_summary.md.
+fn write_follow(c: &Common, tag: &str, spec: &FollowSpec, runs: &mut [FollowRun], wall_s: f64) -> Res<()> {
+    let out = &c.out;
+    let tdir = out.join("traces").join(tag);
     std::fs::create_dir_all(&tdir)?;
-    for r in &mut runs {
+    for r in runs.iter_mut() {
         let f = tdir.join(format!("{}__{}__{}.csv", r.path, r.controller, r.speed_mps));
         r.outcome.write_trace(&f, out).map_err(|e| format!("{}: {e}", f.display()))?;
     }
     let json = serde_json::json!({
         "experiment": "follow",
-        "meta": meta(&a.common, wall_s),
+        "meta": meta(c, wall_s),
         "controllers": spec.controllers.iter().map(|c| c.name()).collect::<Vec<_>>(),
         "paths": spec.paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
         "speeds": spec.speeds,
@@ -298,42 +329,40 @@ fn follow(a: FollowArgs) -> Res<()> {
         "runs": runs,
     });
     write(&out.join(format!("{tag}.json")), &(serde_json::to_string_pretty(&json)? + "\n"))?;
-    write(&out.join(format!("{tag}_laps.csv")), &follow_laps_csv(&runs))?;
-    write(&out.join(format!("{tag}_summary.md")), &follow_markdown(&runs))?;
+    write(&out.join(format!("{tag}_laps.csv")), &follow_laps_csv(runs))?;
+    write(&out.join(format!("{tag}_summary.md")), &follow_markdown(runs))?;
     let bad = runs.iter().filter(|r| r.status != "ok").count();
     eprintln!("fkd-eval: {} runs ({bad} not ok) in {wall_s:.1} s -> {}/{tag}.json", runs.len(), out.display());
-    if let Some(h) = a.fit_hausdorff {
-        let b = FitnessBounds { max_hausdorff_m: h, max_steer_hf_radps: a.fit_steer_hf };
-        let (fit, why) = fitness(&runs, b);
-        let mut text = format!(
-            "# Deployment check\n\n{} runs (bounds: every lap within {h} m Hausdorff, steering HF <= {} rad/s, \
-             all laps completed; configs {:?}, model {})\n\n",
-            runs.len(),
-            a.fit_steer_hf,
-            a.common.sys.configs,
-            a.common.fkd_model.display()
-        );
-        text.push_str(&follow_markdown(&runs));
-        text.push_str(if fit { "\n**FIT TO DRIVE**\n" } else { "\n**NOT FIT TO DRIVE**:\n" });
+    Ok(())
+}
+
+/// The deployment check of `runs` within `b`: OUT/TAG_fitness.md and the verdict on stdout; `with` is added to
+/// the configs in the file's header (the lead the runs drove with). True when fit to drive.
+fn deployment_check(c: &Common, tag: &str, runs: &[FollowRun], b: FitnessBounds, with: &str) -> Res<bool> {
+    let (h, hf) = (b.max_hausdorff_m, b.max_steer_hf_radps);
+    let (fit, why) = fitness(runs, b);
+    let mut text = format!(
+        "# Deployment check\n\n{} runs (bounds: every lap within {h} m Hausdorff, steering HF <= {hf} rad/s, all \
+         laps completed; configs {:?}{with}, model {})\n\n",
+        runs.len(),
+        c.sys.configs,
+        c.fkd_model.display()
+    );
+    text.push_str(&follow_markdown(runs));
+    text.push_str(if fit { "\n**FIT TO DRIVE**\n" } else { "\n**NOT FIT TO DRIVE**:\n" });
+    for w in &why {
+        text.push_str(&format!("- {w}\n"));
+    }
+    write(&c.out.join(format!("{tag}_fitness.md")), &text)?;
+    if fit {
+        println!("fkd-eval: FIT TO DRIVE: {} runs within {h} m and {hf} rad/s steering HF", runs.len());
+    } else {
+        println!("fkd-eval: NOT FIT TO DRIVE ({} problems, {}/{tag}_fitness.md):", why.len(), c.out.display());
         for w in &why {
-            text.push_str(&format!("- {w}\n"));
-        }
-        write(&out.join(format!("{tag}_fitness.md")), &text)?;
-        if fit {
-            println!(
-                "fkd-eval: FIT TO DRIVE: {} runs within {h} m and {} rad/s steering HF",
-                runs.len(),
-                a.fit_steer_hf
-            );
-        } else {
-            println!("fkd-eval: NOT FIT TO DRIVE ({} problems, {}/{tag}_fitness.md):", why.len(), out.display());
-            for w in &why {
-                println!("  {w}");
-            }
-            std::process::exit(3);
+            println!("  {w}");
         }
     }
-    Ok(())
+    Ok(fit)
 }
 
 fn lead(a: LeadArgs) -> Res<()> {
@@ -347,6 +376,13 @@ fn lead(a: LeadArgs) -> Res<()> {
     }
     if !(a.max_steer_hf_ratio.is_finite() && a.max_steer_hf_ratio >= 1.0) {
         return Err(format!("--max-steer-hf-ratio {}: expected a ratio >= 1", a.max_steer_hf_ratio).into());
+    }
+    if let Some(p) = a.fit_paths.iter().find(|p| !a.paths.contains(p)) {
+        return Err(format!(
+            "--fit-paths {}: not one of --paths (the check judges runs the sweep drives)",
+            p.display()
+        )
+        .into());
     }
     let current_s = cfg.section::<UpdaterConfig>("updater")?.epsilon_s;
     let spec = FollowSpec {
@@ -362,8 +398,9 @@ fn lead(a: LeadArgs) -> Res<()> {
     let tag = a.common.tag.clone().unwrap_or_else(|| "lead".into());
     let wall = Instant::now();
     let per = spec.paths.len() * spec.speeds.len();
-    let mut trials = Vec::new();
+    let (mut trials, mut trial_wall_s) = (Vec::new(), Vec::new());
     for &e in &a.leads {
+        let t0 = Instant::now();
         let mut c = cfg.clone();
         c.set("updater.epsilon_s", toml::Value::Float(e), "fkd-eval lead --leads")?;
         let done = std::sync::atomic::AtomicUsize::new(0);
@@ -380,6 +417,7 @@ fn lead(a: LeadArgs) -> Res<()> {
             t.steer_hf_max_radps
         );
         trials.push(t);
+        trial_wall_s.push(t0.elapsed().as_secs_f64());
     }
     let wall_s = wall.elapsed().as_secs_f64();
     lead_hf_ratios(&mut trials);
@@ -439,6 +477,20 @@ fn lead(a: LeadArgs) -> Res<()> {
         trials[i].score_m.unwrap_or(f64::NAN),
         out.display()
     );
+    if let Some(h) = a.fit.fit_hausdorff {
+        // The chosen lead's runs on the check's paths, as `follow --config OUT/TAG.toml` would drive them again.
+        let paths = if a.fit_paths.is_empty() { spec.paths.clone() } else { a.fit_paths.clone() };
+        let keep: Vec<String> = paths.iter().map(|p| p.display().to_string()).collect();
+        let mut runs: Vec<FollowRun> =
+            std::mem::take(&mut trials[i].runs).into_iter().filter(|r| keep.contains(&r.path_file)).collect();
+        let fspec = FollowSpec { paths, ..spec };
+        write_follow(&a.common, &a.fit_tag, &fspec, &mut runs, trial_wall_s[i])?;
+        let b = FitnessBounds { max_hausdorff_m: h, max_steer_hf_radps: a.fit.fit_steer_hf };
+        let with = format!(" with the chosen lead {e} s ({}/{tag}.toml)", out.display());
+        if !deployment_check(&a.common, &a.fit_tag, &runs, b, &with)? {
+            std::process::exit(3);
+        }
+    }
     Ok(())
 }
 
