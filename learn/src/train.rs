@@ -30,6 +30,8 @@
 //! give the same weights.
 
 use std::io::Write;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
@@ -59,6 +61,9 @@ pub enum TrainError {
          epoch at half the learning rate each (try a lower --lr)"
     )]
     Diverged { model: &'static str, loss: f32, epoch: usize, restarts: usize },
+    /// [`TrainConfig::stop`] was raised (another training beside this one failed).
+    #[error("stopped: a training beside this one failed")]
+    Stopped,
 }
 
 /// The implementation of the training step.
@@ -117,6 +122,10 @@ pub struct TrainConfig {
     /// Print a progress line on stderr.
     #[serde(skip)]
     pub progress: bool,
+    /// Trainings side by side share this flag: one that fails raises it (the caller does), and the others end
+    /// at their next batch with [`TrainError::Stopped`] instead of running on to no use.
+    #[serde(skip)]
+    pub stop: Option<Arc<AtomicBool>>,
 }
 
 impl Default for TrainConfig {
@@ -140,6 +149,7 @@ impl Default for TrainConfig {
             init_epochs: 20,
             init_lr: 3e-4,
             progress: false,
+            stop: None,
         }
     }
 }
@@ -948,6 +958,9 @@ fn train_one(
         let (iterations_0, norms_0) = (iterations, grad_norms.len());
         let mut diverged = None;
         for idx in order.chunks(cfg.batch) {
+            if cfg.stop.as_ref().is_some_and(|f| f.load(Ordering::Relaxed)) {
+                return Err(TrainError::Stopped);
+            }
             let t0 = Instant::now();
             rows.clear();
             idx.iter().for_each(|&i| rows.push(&ds.train_window(i)));
@@ -1529,6 +1542,7 @@ mod tests {
             init_epochs: 20,
             init_lr: 3e-4,
             progress: false,
+            stop: None,
         };
         let a = train(&ds, &cfg).unwrap();
         let e = &a.summary.fkd.epochs;
@@ -1570,6 +1584,14 @@ mod tests {
         assert!(train(&ds, &TrainConfig { ikd_candidates: 0, ..cfg.clone() }).is_err(), "0 candidates");
         let c = train(&ds, &TrainConfig { seed: 6, epochs: 1, ..cfg.clone() }).unwrap();
         assert_ne!(a.fkd.layers[0].weight, c.fkd.layers[0].weight);
+        // A raised stop flag (a training beside this one failed) ends it at the next batch; a lowered one
+        // changes nothing.
+        let flag = Arc::new(AtomicBool::new(true));
+        let stopped = train(&ds, &TrainConfig { stop: Some(flag.clone()), ..cfg.clone() });
+        assert!(matches!(stopped, Err(TrainError::Stopped)), "{:?}", stopped.err());
+        flag.store(false, Ordering::Relaxed);
+        let c2 = train(&ds, &TrainConfig { seed: 6, epochs: 1, stop: Some(flag), ..cfg.clone() }).unwrap();
+        assert_eq!(c2.fkd, c.fkd);
 
         // Training on from a trained FKD (fine-tuning): it starts where that one ended, not from scratch,
         // with its normalization; a model of another size or prior is refused, naming both.
@@ -1643,6 +1665,7 @@ mod tests {
             init_epochs: 20,
             init_lr: 3e-4,
             progress: false,
+            stop: None,
         };
         let v1 = train(&ds, &cfg).unwrap();
         let v2 = train(&ds, &TrainConfig { fkd_layout: FkdLayout::V2, ..cfg }).unwrap();

@@ -1,12 +1,14 @@
 //! `fkd-train`: recordings → trained FKD and IKD weights and a training summary.
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use clap::Parser;
 use fkd_learn::dataset::{Dataset, DatasetConfig};
 use fkd_learn::features::{FkdLayout, Prior};
 use fkd_learn::onnx_export::{export_trained_members, read_members_onnx};
-use fkd_learn::train::{train_from, Backend, TrainConfig, TrainSummary};
+use fkd_learn::train::{train_from, Backend, TrainConfig, TrainError, TrainSummary, Trained};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -174,6 +176,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
         init_epochs: a.init_epochs,
         init_lr: a.init_lr,
         progress: !a.quiet,
+        stop: (init_members.len() > 1).then(|| Arc::new(AtomicBool::new(false))),
     };
     tcfg.validate()?;
     let ds = Dataset::from_recordings(&a.data, dcfg)?;
@@ -217,17 +220,28 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
                 let cfg =
                     TrainConfig { ikd: false, seed: tcfg.seed.wrapping_add(k as u64), progress: false, ..tcfg.clone() };
                 let ds = &ds;
-                sc.spawn(move || train_from(ds, &cfg, Some(w)))
+                sc.spawn(move || failed_stops_all(train_from(ds, &cfg, Some(w)), &cfg))
             })
             .collect();
-        let t = train_from(&ds, &tcfg, init.as_ref());
+        let t = failed_stops_all(train_from(&ds, &tcfg, init.as_ref()), &tcfg);
         (t, handles.into_iter().map(|h| h.join()).collect::<Vec<_>>())
     });
-    let t = t?;
+    let (mut trained, mut errors) = (Vec::new(), Vec::new());
+    for (k, r) in std::iter::once(Ok(t)).chain(others).enumerate() {
+        match r.map_err(|_| format!("the fine-tuning of member {k} panicked"))? {
+            Ok(tk) => trained.push(tk),
+            Err(e) => errors.push((k, e)),
+        }
+    }
+    // A member's own failure is named, not the stop it caused in the members beside it.
+    if let Some((k, e)) = errors.iter().find(|(_, e)| !matches!(e, TrainError::Stopped)).or(errors.first()) {
+        return Err(if init_members.len() > 1 { format!("member {k}: {e}") } else { e.to_string() }.into());
+    }
+    let mut trained = trained.into_iter();
+    let t = trained.next().expect("member 0 trained");
     let mut fkds = vec![t.fkd.clone()];
     let mut member_summaries = Vec::new();
-    for (k, tk) in others.into_iter().enumerate() {
-        let tk = tk.map_err(|_| format!("the fine-tuning of member {} panicked", k + 1))??;
+    for tk in trained {
         fkds.push(tk.fkd);
         member_summaries.push(serde_json::to_value(&tk.summary)?);
     }
@@ -347,4 +361,13 @@ fn report(s: &TrainSummary) {
             cell(3)
         );
     }
+}
+
+/// A training's result, having raised the flag it shares with the trainings beside it when it failed (they stop at
+/// their next batch).
+fn failed_stops_all(r: Result<Trained, TrainError>, cfg: &TrainConfig) -> Result<Trained, TrainError> {
+    if let (Err(_), Some(f)) = (&r, &cfg.stop) {
+        f.store(true, Ordering::Relaxed);
+    }
+    r
 }
