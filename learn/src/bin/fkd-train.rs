@@ -50,7 +50,7 @@ struct Args {
     /// initialization, and train it on the --data: fine-tuning, e.g. the shipped model on your own car's
     /// recordings (docs/training.md). Its size, layout, prior and normalization are kept; --layout, --prior,
     /// --hidden and --layers, if given, must agree with it. An ensemble (fkd-export --ensemble) is fine-tuned
-    /// member by member, the members side by side, and written as an ensemble.
+    /// every member from itself, the members side by side, and written as an ensemble.
     #[arg(long, value_name = "MODEL.onnx")]
     init: Option<PathBuf>,
     /// With --init: the FKD's fine-tuning epochs (the IKD, trained afresh, keeps --epochs).
@@ -137,7 +137,7 @@ fn run(a: Args) -> Result<(), Box<dyn std::error::Error>> {
     };
     // With --init, the size, layout and prior are the initial model's; given ones must agree
     // (train_from names a difference).
-    // An ensemble (fkd-export --ensemble) is fine-tuned member by member (below).
+    // An ensemble (fkd-export --ensemble): every member is fine-tuned from itself (below).
     let init_members = match &a.init {
         Some(p) => read_members_onnx(p)?.0,
         None => Vec::new(),
